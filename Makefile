@@ -1,0 +1,29 @@
+# Two commands for a fresh machine (see README):
+#   make demo   set up .venv and run the main job on the built-in synthetic demo pair
+#   make test   set up .venv with the test tools and run the test suite
+VENV ?= .venv
+export VENV
+
+.PHONY: setup setup-dev demo app test lint clean
+
+setup:
+	@bash scripts/setup.sh
+
+setup-dev:
+	@bash scripts/setup.sh --dev
+
+demo: setup
+	$(VENV)/bin/gegs synth --demo --out out/demo_pair.npz
+	$(VENV)/bin/gegs register out/demo_pair.npz --json out/demo_result.json
+
+app: setup
+	$(VENV)/bin/gegs-app --host 127.0.0.1 --port 8000
+
+test: setup-dev
+	$(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
+
+lint: setup-dev
+	$(VENV)/bin/ruff check gegs app tests benchmarks
+
+clean:
+	rm -rf out .pytest_cache

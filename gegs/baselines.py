@@ -1,0 +1,96 @@
+"""Open3D baselines that GeGS is measured against, with the Open3D tutorials' settings.
+
+- :func:`fpfh_ransac`: global registration (FPFH + RANSAC), the "Global registration" tutorial:
+  voxel 5 cm, normals at 2 voxels (30 nn), FPFH at 5 voxels (100 nn), mutual filter, distance 1.5 voxel,
+  edge-length 0.9 and distance checkers, 100k iterations at confidence 0.999.
+- :func:`colored_icp`: multi-scale colored ICP, the "Colored point cloud registration" tutorial:
+  radii 4/2/1 cm with 50/30/14 iterations.
+
+They are baselines only: GeGS's own stages never call them (the fine stage must beat colored ICP
+with its own code). They are here so that a benchmark runs both on the same pairs in one run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from gegs.types import PointCloud
+
+
+@dataclass
+class BaselineResult:
+    T: np.ndarray  # (4, 4) src -> tgt
+    seconds: float
+    fitness: float
+    inlier_rmse: float
+    method: str
+
+
+def _o3d_cloud(cloud: PointCloud):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz.astype(np.float64)))
+    pcd.colors = o3d.utility.Vector3dVector(cloud.colors_or_grey().astype(np.float64))
+    return pcd
+
+
+def _preprocess(pcd, voxel: float):
+    import open3d as o3d
+
+    down = pcd.voxel_down_sample(voxel)
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2, max_nn=30))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 5, max_nn=100)
+    )
+    return down, fpfh
+
+
+def fpfh_ransac(
+    src: PointCloud, tgt: PointCloud, voxel: float = 0.05, max_iterations: int = 100_000,
+    confidence: float = 0.999, seed: int = 0,
+) -> BaselineResult:
+    """Open3D FPFH + RANSAC with the tutorial's settings (see module docstring)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(seed)
+    t0 = time.perf_counter()
+    s_down, s_f = _preprocess(_o3d_cloud(src), voxel)
+    t_down, t_f = _preprocess(_o3d_cloud(tgt), voxel)
+    dist = voxel * 1.5
+    res = reg.registration_ransac_based_on_feature_matching(
+        s_down, t_down, s_f, t_f, True, dist,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        reg.RANSACConvergenceCriteria(max_iterations, confidence),
+    )
+    return BaselineResult(np.asarray(res.transformation).copy(), time.perf_counter() - t0,
+                          float(res.fitness), float(res.inlier_rmse), "open3d_fpfh_ransac")
+
+
+def colored_icp(
+    src: PointCloud, tgt: PointCloud, init: np.ndarray,
+    radii: tuple[float, ...] = (0.04, 0.02, 0.01), iterations: tuple[int, ...] = (50, 30, 14),
+) -> BaselineResult:
+    """Open3D multi-scale colored ICP from ``init`` with the tutorial's settings."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    t0 = time.perf_counter()
+    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
+    T = np.asarray(init, dtype=np.float64).copy()
+    res = None
+    for radius, iters in zip(radii, iterations):
+        sd, td = s.voxel_down_sample(radius), t.voxel_down_sample(radius)
+        for p in (sd, td):
+            p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius * 2, max_nn=30))
+        res = reg.registration_colored_icp(
+            sd, td, radius, T, reg.TransformationEstimationForColoredICP(),
+            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
+        )
+        T = np.asarray(res.transformation).copy()
+    return BaselineResult(T, time.perf_counter() - t0, float(res.fitness), float(res.inlier_rmse),
+                          "open3d_colored_icp")

@@ -1,0 +1,285 @@
+"""The ``gegs`` command line: ``info``, ``synth``, ``register``.
+
+Errors the user can fix print one line (``gegs: error: ...``) and exit with status 2; nothing prints a
+traceback unless ``GEGS_DEBUG=1`` is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gegs.errors import GegsError, InputError
+
+
+def _fmt_T(T: np.ndarray) -> str:
+    return "\n".join(" ".join(f"{v: .9f}" for v in row) for row in np.asarray(T))
+
+
+def _is_pair_file(path: Path) -> bool:
+    if path.suffix.lower() != ".npz" or not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            return "src_xyz" in d.files and "tgt_xyz" in d.files
+    except Exception:
+        return False
+
+
+def load_inputs(paths: list[str], gt: str | None = None):
+    """One pair npz, or a source and a target cloud in any readable format -> Pair."""
+    from gegs.data.pairs import load_pair
+    from gegs.io import read_cloud, read_transform
+    from gegs.types import Pair
+
+    if len(paths) == 1:
+        p = Path(paths[0])
+        if not _is_pair_file(p):
+            raise InputError(p, "one input must be a pair .npz (src_xyz, tgt_xyz, ...)",
+                             expected="PAIR.npz or SRC TGT", got=p.name)
+        pair = load_pair(p)
+    elif len(paths) == 2:
+        src, tgt = read_cloud(paths[0]), read_cloud(paths[1])
+        pair = Pair(src, tgt, None, {"src_file": str(paths[0]), "tgt_file": str(paths[1])},
+                    name=f"{Path(paths[0]).stem}_to_{Path(paths[1]).stem}")
+    else:
+        raise InputError(None, "register takes a pair .npz or two clouds", expected="1 or 2 files",
+                         got=f"{len(paths)} files")
+    if gt is not None:
+        pair.T_gt = read_transform(gt)
+    return pair
+
+
+# ----------------------------------------------------------------------------------------- info
+def cmd_info(args: argparse.Namespace) -> int:
+    from gegs.io import describe, read_cloud
+
+    path = Path(args.file)
+    if _is_pair_file(path):
+        from gegs.data.pairs import load_pair, pair_summary
+
+        pair = load_pair(path)
+        out = {"pair": pair_summary(pair), "src": describe(pair.src), "tgt": describe(pair.tgt),
+               "T_gt": None if pair.T_gt is None else pair.T_gt.tolist()}
+    else:
+        out = describe(read_cloud(path))
+    if args.json:
+        print(json.dumps(out, indent=2, default=_json_default))
+    else:
+        _print_tree(out)
+    return 0
+
+
+def _print_tree(d: dict, indent: int = 0) -> None:
+    for k, v in d.items():
+        if isinstance(v, dict):
+            print(" " * indent + f"{k}:")
+            _print_tree(v, indent + 2)
+        else:
+            if isinstance(v, float):
+                v = f"{v:.6g}"
+            elif isinstance(v, (list, tuple)) and v and isinstance(v[0], float):
+                v = "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+            print(" " * indent + f"{k}: {v}")
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    return str(o)
+
+
+# ---------------------------------------------------------------------------------------- synth
+def cmd_synth(args: argparse.Namespace) -> int:
+    from gegs.data.pairs import save_pair
+    from gegs.data.synthetic import demo_pair, make_pair
+
+    t0 = time.perf_counter()
+    if args.demo:
+        pair = demo_pair()
+    else:
+        overrides = {"overlap": args.overlap, "seed": args.seed}
+        pair = make_pair(**overrides)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_pair(out, pair)
+    m = pair.meta
+    print(f"wrote {out}: {len(pair.src)} / {len(pair.tgt)} points, overlap src {m.get('overlap_src', float('nan')):.3f}"
+          f" tgt {m.get('overlap_tgt', float('nan')):.3f} (requested {m.get('overlap_requested', args.overlap)}),"
+          f" {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+# ------------------------------------------------------------------------------------- register
+def _progress_observer(enabled: bool):
+    """A tqdm bar over the pipeline's stages (stderr), or a no-op."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    stages = {"PairLoaded": "superpoints", "SuperpointGaussians": "matching", "Correspondences": "estimator",
+              "CoarsePose": "refine", "Finished": "done", "Failed": "failed"}
+    bar = tqdm(total=6, desc="register", unit="stage", file=sys.stderr, leave=False)
+
+    def obs(ev):
+        if ev.type in stages:
+            bar.set_postfix_str(stages[ev.type])
+            bar.update(1)
+        if ev.type in ("Finished", "Failed"):
+            bar.close()
+
+    return obs
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from gegs.config import RegistrationConfig
+    from gegs.io import read_transform
+    from gegs.pipeline import Pipeline
+
+    cfg = RegistrationConfig.from_dict(json.loads(Path(args.config).read_text()) if args.config else None)
+    cfg.matcher = args.matcher
+    cfg.coarse = args.coarse
+    cfg.device = args.device
+    if args.no_gaussian:
+        cfg.gaussian_registration.enabled = False
+    try:
+        import torch
+
+        torch.device(args.device)
+    except (RuntimeError, ValueError) as e:
+        raise GegsError(f"--device {args.device!r}: not a torch device ({e})") from None
+    init = read_transform(args.init) if args.init else None
+    if args.coarse == "none" and init is None:
+        raise GegsError("--coarse none runs only the fine stage and needs a start pose: add --init FILE")
+
+    pipe = Pipeline(cfg)  # validates the config and the matcher before any file is read
+    pair = load_inputs(args.inputs, args.gt)
+    for c in (pair.src, pair.tgt):
+        for w in c.warnings:
+            print(f"gegs: warning: {c.name}: {w}", file=sys.stderr)
+    obs = _progress_observer(not args.quiet and sys.stderr.isatty())
+    if obs is not None:
+        pipe.emit.add(obs)
+    res = pipe.run(pair, init=init)
+
+    out = res.to_json()
+    out["pair"] = pair.name
+    print(_fmt_T(res.transform))
+    status = "success" if res.success else "FAILED"
+    print(f"gegs: {status}: {res.reason} ({res.timings.get('total', 0):.2f} s)", file=sys.stderr)
+    if res.metrics:
+        m = res.metrics
+        rmse = "n/a" if m.get("rmse_m") is None else f"{m['rmse_m']:.4f} m"
+        print(f"gegs: vs ground truth: RRE {m['rre_deg']:.3f} deg, RTE {m['rte_m'] * 100:.2f} cm, RMSE {rmse}, "
+              f"within 15 deg / 30 cm: {m['success']}", file=sys.stderr)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2, default=_json_default))
+    return 0 if res.success else 3
+
+
+# ---------------------------------------------------------------------------------------- bench
+def cmd_bench(args: argparse.Namespace) -> int:
+    from gegs import bench
+    from gegs.data import shared_data_dir
+    from gegs.data.pairs import load_pair
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in bench.METHODS:
+            raise GegsError(f"--methods: unknown method {m!r} (expected some of {', '.join(bench.METHODS)})")
+    if args.pairs:
+        pairs = [load_pair(p) for p in args.pairs]
+        for p in pairs:
+            if p.T_gt is None:
+                raise InputError(p.name, "a benchmark pair needs ground truth", field="T_gt")
+        total = len(pairs)
+    else:
+        root = Path(args.data) if args.data else shared_data_dir()
+        if root is None:
+            raise GegsError("no pairs given and the shared data folder was not found (set GEGS_SHARED_DATA or --data)")
+        pairs = list(bench.seven_scenes_pairs(root, min_overlap=args.min_overlap, limit=args.limit))
+        total = len(pairs)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="bench", unit="pair", file=sys.stderr, disable=not sys.stderr.isatty())
+    rows = bench.run_benchmark(pairs, methods, progress=lambda k, p: bar.update(1 if k else 0))
+    bar.close()
+    summary = bench.summarize(rows)
+    print(bench.format_table(summary))
+    if args.json:
+        bench.write_json(args.json, rows, summary)
+    return 0
+
+
+# ----------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gegs", description="GeGS-PCR colored point-cloud registration")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("info", help="points, bounds and color stats of a cloud or pair file")
+    s.add_argument("file")
+    s.add_argument("--json", action="store_true", help="print JSON")
+    s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("synth", help="generate a synthetic colored scan pair (npz)")
+    s.add_argument("--overlap", type=float, default=0.5, help="3DMatch-convention overlap, 0.1-0.9")
+    s.add_argument("--seed", type=int, default=0, help="seeds >= 9000 are reserved for evaluation")
+    s.add_argument("--demo", action="store_true", help="the app's built-in demo pair")
+    s.add_argument("--out", required=True, help="output .npz")
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("register", help="register SRC onto TGT (or a PAIR.npz); prints the 4x4 transform")
+    s.add_argument("inputs", nargs="+", metavar="FILE", help="PAIR.npz, or SRC TGT in any readable format")
+    s.add_argument("--json", metavar="OUT", help="write transform, timings, iterations, metrics as JSON")
+    s.add_argument("--gt", metavar="FILE", help="4x4 ground-truth transform (text) for metrics")
+    s.add_argument("--matcher", choices=["fpfh", "learned"], default="fpfh")
+    s.add_argument("--coarse", choices=["lgr", "ransac", "none"], default="lgr",
+                   help="robust estimator, or 'none' to skip the coarse stage (needs --init)")
+    s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")
+    s.add_argument("--init", metavar="FILE", help="4x4 start pose (text)")
+    s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
+    s.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_register)
+
+    s = sub.add_parser("bench", help="GeGS vs Open3D baselines on the same pairs (RR, RRE, RTE, time)")
+    s.add_argument("pairs", nargs="*", metavar="PAIR.npz", help="pairs with ground truth (default: 7-Scenes)")
+    s.add_argument("--methods", default="gegs,gegs_no_gaussian,fpfh_ransac",
+                   help="comma-separated: gegs, gegs_ransac, gegs_no_gaussian, fpfh_ransac")
+    s.add_argument("--data", help="shared data folder (default: $GEGS_SHARED_DATA or ../shared/data)")
+    s.add_argument("--min-overlap", type=float, default=0.1, help="7-Scenes: smallest overlap kept")
+    s.add_argument("--limit", type=int, help="7-Scenes: evenly spaced subset of this many pairs")
+    s.add_argument("--json", metavar="OUT", help="write per-pair rows and the summary")
+    s.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except GegsError as e:
+        print(f"gegs: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("gegs: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug in GeGS: one line, traceback only on request
+        if os.environ.get("GEGS_DEBUG"):
+            raise
+        print(f"gegs: internal error: {type(e).__name__}: {e} (set GEGS_DEBUG=1 for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""Every default of the pipeline in one place, with the paper's ranges.
+
+``RegistrationConfig`` is a tree of small dataclasses, one per stage. A field's metadata may carry
+``range=(lo, hi)`` (the paper's stated range where it gives one) and ``choices``; :meth:`validate`
+checks them and raises :class:`~gegs.errors.ConfigError` naming the field. ``from_dict`` / ``to_dict``
+round-trip through JSON (the app's job config and ``gegs register --config``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from gegs.errors import ConfigError
+
+
+def _f(default: Any, *, range: tuple[float, float] | None = None, choices: tuple | None = None, doc: str = ""):
+    meta = {"doc": doc}
+    if range is not None:
+        meta["range"] = range
+    if choices is not None:
+        meta["choices"] = choices
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class PreprocessConfig:
+    """Input conditioning shared by every stage."""
+
+    voxel: float = _f(0.025, range=(0.005, 1.0), doc="dense level: grid-subsampling voxel (m); 3DMatch uses 2.5 cm")
+    max_points: int = _f(100_000, range=(100, 5_000_000), doc="random cap after subsampling (deterministic seed)")
+    normal_knn: int = _f(30, range=(5, 100), doc="neighbours for normal estimation")
+
+
+@dataclass
+class SuperpointConfig:
+    """Superpoints (the coarsest grid level) and their Gaussians, eq. 4."""
+
+    voxel: float = _f(0.15, range=(0.02, 5.0), doc="superpoint grid voxel (m)")
+    patch_size: int = _f(64, range=(4, 512), doc="cap on points per superpoint patch (nearest kept)")
+    normal_lambda: float = _f(0.05, range=(0.01, 0.1), doc="lambda of eq. 4: strength of the n n^T term")
+    lambda_mode: str = _f("relative", choices=("relative", "absolute"),
+                          doc="eq. 4 reading: lambda times the patch's mean variance (default) or in m^2 as printed")
+    min_scale: float = _f(1e-3, range=(1e-6, 0.1), doc="floor on Gaussian std-devs (m) so flat patches stay invertible")
+    color_space: str = _f("hsv", choices=("rgb", "hsv", "lab"), doc="Sec. 3.1: HSV indoors, LAB outdoors")
+
+
+@dataclass
+class FPFHMatcherConfig:
+    """The training-free matcher (``--matcher fpfh``): FPFH + color descriptors."""
+
+    voxel: float = _f(0.05, range=(0.01, 1.0), doc="descriptor level voxel (m); Open3D's tutorial uses 5 cm")
+    normal_radius: float = _f(2.0, range=(1.0, 5.0), doc="normal radius, in voxels")
+    feature_radius: float = _f(5.0, range=(2.0, 10.0), doc="FPFH radius, in voxels")
+    color_bins: int = _f(6, range=(0, 32), doc="bins per HSV channel of the color histogram (0 = geometry only)")
+    color_weight: float = _f(0.6, range=(0.0, 10.0), doc="weight of the color block against FPFH (both L2-normalized)")
+    superpoint_top_k: int = _f(3, range=(1, 32), doc="candidate target superpoints kept per source superpoint")
+    max_superpoint_matches: int = _f(256, range=(8, 4096), doc="superpoint correspondences kept, best score first")
+    dual_softmax_temperature: float = _f(0.1, range=(0.01, 1.0), doc="temperature of the dual-softmax scores")
+    global_matches: bool = _f(True, doc="also keep global mutual-NN point matches (group -1) beside the patch matches")
+
+
+@dataclass
+class EstimatorConfig:
+    """Robust pose hypotheses from correspondences: LGR (local-to-global) or RANSAC."""
+
+    method: str = _f("lgr", choices=("lgr", "ransac"), doc="lgr: GeoTransformer-style; ransac: Open3D-style sampling")
+    inlier_threshold: float = _f(0.1, range=(0.01, 1.0), doc="point inlier distance (m) for hypothesis scoring")
+    refine_iterations: int = _f(5, range=(0, 50), doc="LGR global refinement rounds on the inliers")
+    compatibility_seeds: int = _f(100, range=(0, 2000), doc="LGR: extra local hypotheses from spatial compatibility")
+    ransac_iterations: int = _f(50_000, range=(100, 1_000_000), doc="RANSAC samples (the paper's RANSAC-50k)")
+    min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
+    min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")
+    seed: int = _f(0, doc="random seed of the sampling estimators")
+
+
+@dataclass
+class GaussianRegistrationConfig:
+    """Gaussian superpoint registration, eq. 6-9."""
+
+    enabled: bool = _f(True, doc="off = ablation: the coarse pose is the estimator's pose")
+    lambda_d: float = _f(0.1, range=(0.05, 0.2), doc="weight of ||Sigma_i - Sigma_j||_F in d_ij")
+    gamma: float = _f(2.0, range=(1.0, 3.0), doc="softmax sensitivity of eq. 6")
+    distance_scale: str = _f(
+        "voxel", choices=("voxel", "metric"),
+        doc="eq. 6 reading: 'voxel' measures d_ij in units of the superpoint voxel (gamma in [1,3] is then "
+            "meaningful); 'metric' uses metres as written",
+    )
+    weighting: str = _f(
+        "gicp", choices=("isotropic", "literal", "gicp"),
+        doc="eq. 7-8 reading: 'gicp' (default) minimizes eq. 7's Mahalanobis objective by Gauss-Newton; "
+            "'isotropic' uses eq. 8-9's SVD with scalar weights A_ij * 3 / tr(Sigma_j); 'literal' "
+            "H = sum A Sigma_j^-1 a b^T exactly as printed",
+    )
+    candidates: int = _f(4, range=(1, 64), doc="target Gaussians per source Gaussian in the softmax (nearest)")
+    max_iterations: int = _f(15, range=(1, 500), doc="iterations of eq. 6-9")
+    tolerance: float = _f(1e-4, range=(0.0, 1.0), doc="stop when the update's rotation (rad) + translation (m) is below")
+    max_correction_deg: float = _f(10.0, range=(0.0, 180.0), doc="reject a refinement that rotates the seed more than this")
+
+
+@dataclass
+class RegistrationConfig:
+    """The whole pipeline's configuration (coarse stage; the fine stage adds its own block)."""
+
+    device: str = _f("cpu", doc="torch device for the learned parts and rendering")
+    matcher: str = _f("fpfh", choices=("fpfh", "learned"), doc="superpoint matcher")
+    coarse: str = _f("lgr", choices=("lgr", "ransac", "none"), doc="'none' skips the coarse stage (use with init)")
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
+    fpfh: FPFHMatcherConfig = field(default_factory=FPFHMatcherConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    gaussian_registration: GaussianRegistrationConfig = field(default_factory=GaussianRegistrationConfig)
+
+    # ------------------------------------------------------------------ (de)serialization
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> RegistrationConfig:
+        cfg = _from_dict(cls, d or {}, "")
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> RegistrationConfig:
+        _validate(self, "")
+        return self
+
+
+def _from_dict(cls, d: dict, prefix: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"config{prefix}: expected an object, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in d.items():
+        if k not in fields:
+            raise ConfigError(f"config{prefix}: unknown key {k!r} (expected one of {sorted(fields)})")
+        f = fields[k]
+        sub = f.default_factory if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+        if sub is not None and dataclasses.is_dataclass(sub):
+            kwargs[k] = _from_dict(sub, v, f"{prefix}.{k}")
+        else:
+            kwargs[k] = v
+    return cls(**kwargs)
+
+
+def _validate(obj, prefix: str) -> None:
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        name = f"{prefix}.{f.name}".lstrip(".")
+        if dataclasses.is_dataclass(v):
+            _validate(v, name)
+            continue
+        default = f.default
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ConfigError(f"config {name}: expected true/false, got {v!r}")
+        elif isinstance(default, (int, float)) and not isinstance(default, bool):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"config {name}: expected a number, got {v!r}")
+            if isinstance(default, int) and not isinstance(default, bool) and not float(v).is_integer():
+                raise ConfigError(f"config {name}: expected an integer, got {v!r}")
+        elif isinstance(default, str) and not isinstance(v, str):
+            raise ConfigError(f"config {name}: expected a string, got {v!r}")
+        r = f.metadata.get("range")
+        if r is not None and not (r[0] <= v <= r[1]):
+            raise ConfigError(f"config {name}: {v!r} is outside the allowed range [{r[0]}, {r[1]}]")
+        c = f.metadata.get("choices")
+        if c is not None and v not in c:
+            raise ConfigError(f"config {name}: {v!r} is not one of {list(c)}")

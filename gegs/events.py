@@ -1,0 +1,213 @@
+"""Typed pipeline events and the observer plumbing.
+
+The pipeline emits one event per stage result (paper Fig. 2 order) to observers: plain callables
+``observer(event) -> None``. The CLI progress bar, the rerun recording (``gegs``) and the viser scene
+and SSE stream (``app/``) are all observers; the library never imports them.
+
+The pipeline never waits on a slow observer: wrap it in :class:`QueuedObserver`. An observer that
+raises is logged and detached; it never fails the registration.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Event:
+    """Base: every event knows its run, its stage and its wall-clock time."""
+
+    run_id: str = ""
+    stage: str = ""
+    t: float = field(default_factory=time.time)
+
+    @property
+    def type(self) -> str:
+        return type(self).__name__
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict (arrays as nested lists, NaN/Inf as None)."""
+        out: dict[str, Any] = {"type": self.type}
+        for f in fields(self):
+            out[f.name] = _jsonable(getattr(self, f.name))
+        return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class PairLoaded(Event):
+    """The two clouds as given (each in its own frame). T_gt is None unless ground truth is known."""
+
+    name: str
+    src_xyz: np.ndarray  # (N, 3) float32
+    src_rgb: np.ndarray  # (N, 3) float32 in [0, 1]
+    tgt_xyz: np.ndarray  # (M, 3)
+    tgt_rgb: np.ndarray  # (M, 3)
+    T_gt: np.ndarray | None = None  # (4, 4)
+    stage: str = "input"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SuperpointGaussians(Event):
+    """One 3D Gaussian per superpoint (eq. 4) of one side, in that side's own frame."""
+
+    side: str  # "src" | "tgt"
+    means: np.ndarray  # (K, 3)
+    covariances: np.ndarray  # (K, 3, 3)
+    rgb: np.ndarray  # (K, 3) in [0, 1]
+    opacity: np.ndarray  # (K,)
+    stage: str = "coarse"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Correspondences(Event):
+    """Putative matches. ``src_xyz``/``tgt_xyz`` are the matched positions (each in its own frame) so
+    an observer can draw them without keeping the clouds. ``inlier_mask`` only with ground truth."""
+
+    kind: str  # "superpoint" | "point"
+    src_idx: np.ndarray  # (K,) int
+    tgt_idx: np.ndarray  # (K,) int
+    scores: np.ndarray  # (K,) float, higher is better
+    src_xyz: np.ndarray  # (K, 3)
+    tgt_xyz: np.ndarray  # (K, 3)
+    inlier_mask: np.ndarray | None = None  # (K,) bool, from T_gt
+    stage: str = "coarse"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Attention(Event):
+    """Top-k attention (or, for the training-free matcher, descriptor similarity) of query superpoints."""
+
+    layer: int
+    kind: str  # "self" | "cross" | "descriptor"
+    side: str  # side of the queries
+    query_idx: np.ndarray  # (Q,)
+    key_idx: np.ndarray  # (Q, k) indices into the key side's superpoints
+    weights: np.ndarray  # (Q, k)
+    stage: str = "coarse"
+
+
+@dataclass(frozen=True, kw_only=True)
+class CoarsePose(Event):
+    """A coarse pose estimate: the robust estimator's (method 'lgr'/'ransac') and, after it, the
+    Gaussian superpoint registration's (method 'gaussian', eq. 6-9)."""
+
+    T: np.ndarray  # (4, 4) src -> tgt
+    method: str
+    n_inliers: int
+    inlier_ratio: float
+    stage: str = "coarse"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RefineStep(Event):
+    """One fine-refinement iteration (eq. 10-17)."""
+
+    iteration: int
+    T: np.ndarray
+    loss_photo: float
+    loss_geo: float
+    loss_total: float
+    renders: dict[str, tuple[np.ndarray, np.ndarray]] | None = None  # view -> (src_img, tgt_img)
+    stage: str = "fine"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Finished(Event):
+    """The run ended with a result. ``result.success`` may be False (then ``result.reason`` says why)."""
+
+    result: Any  # gegs.pipeline.RegistrationResult
+    stage: str = "done"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Failed(Event):
+    """The run could not complete: bad input or a bug. Not for 'registered but unsure' (see Finished)."""
+
+    error: str
+    kind: str = "error"  # "input" | "config" | "cancelled" | "internal"
+    stage: str = "done"
+
+
+Observer = Callable[[Event], None]
+
+
+class Dispatcher:
+    """Fans events out to observers; an observer that raises is detached with a log line."""
+
+    def __init__(self, observers: Iterable[Observer] = ()) -> None:
+        self._observers = list(observers)
+
+    def add(self, obs: Observer) -> None:
+        self._observers.append(obs)
+
+    def __call__(self, event: Event) -> None:
+        for obs in list(self._observers):
+            try:
+                obs(event)
+            except Exception:  # never let a viewer kill a registration
+                log.exception("observer %r failed on %s; detached", obs, event.type)
+                self._observers.remove(obs)
+
+
+class QueuedObserver:
+    """Runs a slow observer on its own thread so the pipeline never waits for it.
+
+    ``close()`` (or the ``Finished``/``Failed`` event followed by ``close``) drains the queue.
+    """
+
+    def __init__(self, observer: Observer, maxsize: int = 0) -> None:
+        self._obs = observer
+        self._q: queue.Queue = queue.Queue(maxsize)
+        self._thread = threading.Thread(target=self._loop, daemon=True, name=f"observer-{observer!r}")
+        self._thread.start()
+
+    def __call__(self, event: Event) -> None:
+        self._q.put(event)
+
+    def _loop(self) -> None:
+        while True:
+            ev = self._q.get()
+            if ev is None:
+                return
+            try:
+                self._obs(ev)
+            except Exception:
+                log.exception("queued observer %r failed on %s", self._obs, ev.type)
+
+    def close(self, timeout: float | None = None) -> None:
+        self._q.put(None)
+        self._thread.join(timeout)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind == "f":
+            a = v.astype(np.float64)
+            if not np.all(np.isfinite(a)):
+                return np.where(np.isfinite(a), a, np.nan).tolist()  # NaN -> serialized by caller
+            return a.tolist()
+        return v.tolist()
+    if isinstance(v, (np.floating,)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "to_json"):
+        return v.to_json()
+    return v

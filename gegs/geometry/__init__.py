@@ -1,0 +1,1 @@
+"""Geometry helpers: SE(3) algebra, neighbour search, subsampling, overlap."""

@@ -1,0 +1,243 @@
+"""The orchestrator: the stages of the paper's Fig. 2 in order, each emitting a typed event.
+
+    pair -> superpoints + Gaussians (eq. 4)          SuperpointGaussians x2
+         -> superpoint / point matching               Correspondences, Attention
+         -> robust hypothesis (LGR | RANSAC)          CoarsePose(method='lgr'|'ransac')
+         -> Gaussian superpoint registration (6-9)    CoarsePose(method='gaussian')
+         -> [fine refinement, eq. 10-17: its own issue]
+         -> RegistrationResult                        Finished | Failed
+
+Inference never reads ``pair.T_gt``; when it is known, the result carries metrics and the
+correspondence events carry inlier masks (for the viewers), computed after the fact.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gegs import metrics
+from gegs.config import RegistrationConfig
+from gegs.errors import ConfigError, GegsError
+from gegs.events import (
+    Attention,
+    CoarsePose,
+    Correspondences,
+    Dispatcher,
+    Failed,
+    Finished,
+    Observer,
+    PairLoaded,
+    SuperpointGaussians,
+)
+from gegs.registration.estimators import Estimate, lgr, ransac
+from gegs.registration.gaussian_reg import gaussian_registration
+from gegs.registration.matching import FPFHMatcher
+from gegs.registration.superpoints import SuperpointCloud, build_superpoints
+from gegs.types import Pair
+
+
+class Cancelled(GegsError):
+    """The run was cancelled by its caller."""
+
+
+@dataclass
+class RegistrationResult:
+    """What a run produced. ``transform`` maps src into tgt's frame."""
+
+    transform: np.ndarray
+    coarse_transform: np.ndarray
+    success: bool
+    reason: str
+    n_inliers: int
+    inlier_ratio: float
+    method: str
+    timings: dict[str, float] = field(default_factory=dict)
+    iterations: list[dict[str, Any]] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["transform"] = np.asarray(self.transform).tolist()
+        d["coarse_transform"] = np.asarray(self.coarse_transform).tolist()
+        return d
+
+
+def make_matcher(cfg: RegistrationConfig):
+    if cfg.matcher == "fpfh":
+        return FPFHMatcher(cfg.fpfh)
+    if cfg.matcher == "learned":
+        raise ConfigError("matcher 'learned': the learned GeGS-PCR network is not available yet "
+                          "(it lands with its own issue); use matcher 'fpfh'")
+    raise ConfigError(f"unknown matcher {cfg.matcher!r} (expected fpfh or learned)")
+
+
+class Pipeline:
+    """Runs registrations with one config and a set of observers."""
+
+    def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
+        self.config = (config or RegistrationConfig()).validate()
+        self.emit = Dispatcher(observers)
+        self.matcher = make_matcher(self.config)
+
+    def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,
+            cancel: threading.Event | None = None) -> RegistrationResult:
+        """Register ``pair.src`` onto ``pair.tgt``. Emits Finished on a result (even an unsuccessful
+        one) and Failed (then re-raises) on bad input, cancellation or a bug."""
+        rid = run_id or uuid.uuid4().hex[:12]
+        try:
+            result = self._run(pair, init, rid, cancel)
+        except Cancelled as e:
+            self.emit(Failed(run_id=rid, error=str(e) or "cancelled", kind="cancelled"))
+            raise
+        except GegsError as e:
+            self.emit(Failed(run_id=rid, error=str(e), kind="input"))
+            raise
+        except Exception as e:
+            self.emit(Failed(run_id=rid, error=f"{type(e).__name__}: {e}", kind="internal"))
+            raise
+        self.emit(Finished(run_id=rid, result=result))
+        return result
+
+    # -------------------------------------------------------------------------------------------
+    def _run(self, pair: Pair, init, rid: str, cancel) -> RegistrationResult:
+        cfg = self.config
+        timings: dict[str, float] = {}
+        t_start = time.perf_counter()
+
+        def check():
+            if cancel is not None and cancel.is_set():
+                raise Cancelled("cancelled")
+
+        def lap(name: str, t0: float) -> float:
+            t1 = time.perf_counter()
+            timings[name] = timings.get(name, 0.0) + (t1 - t0)
+            return t1
+
+        self.emit(PairLoaded(run_id=rid, name=pair.name, src_xyz=pair.src.xyz, src_rgb=pair.src.colors_or_grey(),
+                             tgt_xyz=pair.tgt.xyz, tgt_rgb=pair.tgt.colors_or_grey(), T_gt=pair.T_gt))
+        if cfg.coarse == "none":
+            if init is None:
+                raise ConfigError("coarse 'none' needs a start pose (init)")
+            T = np.asarray(init, dtype=np.float64)
+            result = RegistrationResult(T, T, True, "coarse stage skipped; start pose given", 0, 0.0, "init")
+            timings["total"] = time.perf_counter() - t_start
+            result.timings = timings
+            return self._with_metrics(result, pair)
+
+        # 1. superpoints and their Gaussians (eq. 4)
+        t = time.perf_counter()
+        sides: dict[str, SuperpointCloud] = {}
+        for side, cloud in (("src", pair.src), ("tgt", pair.tgt)):
+            sc = build_superpoints(cloud, cfg.preprocess, cfg.superpoints)
+            sides[side] = sc
+            g = sc.gaussians
+            self.emit(SuperpointGaussians(run_id=rid, side=side, means=g.means, covariances=g.covariances,
+                                          rgb=g.rgb, opacity=g.opacity))
+            check()
+        t = lap("superpoints", t)
+        src, tgt = sides["src"], sides["tgt"]
+
+        # 2. superpoint matching, then point matching inside matched patches
+        m, ds, dt = self.matcher(src, tgt)
+        t = lap("matching", t)
+        gt = pair.T_gt
+        sp_inl = pt_inl = None
+        if gt is not None:  # for the viewers only; nothing below reads it
+            sp_inl = _residual(gt, src.superpoints[m.sp_src], tgt.superpoints[m.sp_tgt]) < cfg.superpoints.voxel
+            pt_inl = _residual(gt, m.src_xyz, m.tgt_xyz) < metrics.IR_THRESHOLD
+        self.emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
+                                  scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
+                                  tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
+        self.emit(Attention(run_id=rid, layer=0, kind="descriptor", side="src",
+                            query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
+        self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
+                                  src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
+        check()
+
+        # 3. robust hypothesis
+        est = self._estimate(m)
+        t = lap("estimator", t)
+        self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
+                             inlier_ratio=est.inlier_ratio))
+        check()
+
+        # 4. Gaussian superpoint registration (eq. 6-9), kept only if it explains the dense clouds better
+        T_coarse = est.T
+        details: dict[str, Any] = {"n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
+                                   "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
+                                   "n_hypotheses": est.n_hypotheses}
+        gr = cfg.gaussian_registration
+        if gr.enabled and est.n_inliers >= 3:
+            g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
+                                      lambda_d=gr.lambda_d, gamma=gr.gamma, distance_scale=gr.distance_scale,
+                                      weighting=gr.weighting, candidates=gr.candidates,
+                                      max_iterations=gr.max_iterations, tolerance=gr.tolerance,
+                                      max_correction_deg=gr.max_correction_deg)
+            tree = cKDTree(tgt.xyz)
+            f_seed = _fitness(tree, src.xyz, est.T, 1.5 * cfg.preprocess.voxel)
+            f_g = _fitness(tree, src.xyz, g.T, 1.5 * cfg.preprocess.voxel)
+            kept = g.rejected is None and f_g >= f_seed
+            details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
+                                                "fitness_seed": f_seed, "fitness": f_g, "kept": kept,
+                                                "rejected": g.rejected}
+            if kept:
+                T_coarse = g.T
+            self.emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
+                                 inlier_ratio=est.inlier_ratio))
+            t = lap("gaussian_registration", t)
+
+        ok, reason = self._success(est)
+        timings["total"] = time.perf_counter() - t_start
+        result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
+                                    est.method, timings, [], {}, details)
+        return self._with_metrics(result, pair)
+
+    def _estimate(self, m) -> Estimate:
+        e = self.config.estimator
+        method = self.config.coarse
+        if method == "ransac":
+            return ransac(m.src_xyz, m.tgt_xyz, m.scores, tau=e.inlier_threshold, iterations=e.ransac_iterations,
+                          rounds=e.refine_iterations, seed=e.seed)
+        return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
+                   seeds=e.compatibility_seeds)
+
+    def _success(self, est: Estimate) -> tuple[bool, str]:
+        e = self.config.estimator
+        if est.n_inliers < e.min_inliers:
+            return False, (f"too few inliers: {est.n_inliers} correspondences agree with the best pose "
+                           f"(need {e.min_inliers}); the clouds may not overlap")
+        if est.inlier_ratio < e.min_inlier_ratio:
+            return False, (f"too few inliers: {est.inlier_ratio:.1%} of correspondences agree with the best "
+                           f"pose (need {e.min_inlier_ratio:.0%}); the clouds may not overlap")
+        return True, f"{est.n_inliers} inlier correspondences ({est.inlier_ratio:.1%})"
+
+    @staticmethod
+    def _with_metrics(result: RegistrationResult, pair: Pair) -> RegistrationResult:
+        if pair.T_gt is not None:
+            result.metrics = metrics.evaluate_pose(result.transform, pair.T_gt, pair.src.xyz, pair.tgt.xyz).to_dict()
+            result.metrics["coarse"] = metrics.evaluate_pose(result.coarse_transform, pair.T_gt).to_dict()
+        return result
+
+
+def register(pair: Pair, config: RegistrationConfig | None = None, observers=(), **kw) -> RegistrationResult:
+    """One-shot convenience: ``Pipeline(config, observers).run(pair, **kw)``."""
+    return Pipeline(config, observers).run(pair, **kw)
+
+
+def _residual(T, P, Q):
+    T = np.asarray(T, dtype=np.float64)
+    return np.linalg.norm(np.asarray(P, dtype=np.float64) @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
+
+
+def _fitness(tree: cKDTree, xyz: np.ndarray, T: np.ndarray, radius: float) -> float:
+    x = np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    d, _ = tree.query(x, k=1, distance_upper_bound=radius, workers=-1)
+    return float(np.mean(np.isfinite(d)))

@@ -1,0 +1,1 @@
+"""Registration stages: the training-free matcher, robust estimators, Gaussian superpoint registration."""

@@ -1,0 +1,204 @@
+"""Robust pose hypotheses from point correspondences: LGR and RANSAC.
+
+- :func:`lgr`: local-to-global registration (GeoTransformer). Every superpoint match gives a local
+  hypothesis (weighted SVD on the point correspondences of its patch pair); each is scored globally
+  by the correspondences it explains; the best is refined on its inliers for a few rounds.
+- :func:`ransac`: minimal 3-point samples weighted by score, an edge-length pre-check as in Open3D,
+  hypotheses scored in vectorized batches (the paper's RANSAC-50k row).
+
+Both return an :class:`Estimate` whose ``n_inliers`` / ``inlier_ratio`` feed the success test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Estimate:
+    T: np.ndarray  # (4, 4)
+    inliers: np.ndarray  # (C,) bool over the correspondences
+    n_inliers: int
+    inlier_ratio: float
+    method: str
+    n_hypotheses: int
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least-squares rigid transform mapping P (N, 3) onto Q (N, 3) (eq. 1 solved by SVD)."""
+    return kabsch_batched(P[None], Q[None], None if w is None else w[None])[0]
+
+
+def kabsch_batched(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Batched weighted Kabsch: P, Q (B, N, 3), w (B, N) -> (B, 4, 4)."""
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    if w is None:
+        w = np.ones(P.shape[:2])
+    w = np.asarray(w, dtype=np.float64)
+    ws = np.maximum(w.sum(1, keepdims=True), 1e-12)
+    cp = (P * w[..., None]).sum(1) / ws
+    cq = (Q * w[..., None]).sum(1) / ws
+    H = np.einsum("bn,bni,bnj->bij", w, P - cp[:, None], Q - cq[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
+    D = np.tile(np.eye(3), (len(P), 1, 1))
+    D[:, 2, 2] = d
+    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)  # V D U^T
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = cq - np.einsum("bij,bj->bi", R, cp)
+    return T
+
+
+def residuals(T: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """||T P - Q|| for hypotheses T (B, 4, 4) -> (B, N); or T (4, 4) -> (N,)."""
+    if T.ndim == 2:
+        return np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
+    X = np.einsum("bij,nj->bni", T[:, :3, :3], P) + T[:, None, :3, 3]
+    return np.linalg.norm(X - Q[None], axis=2)
+
+
+def refine_on_inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, w: np.ndarray, tau: float, rounds: int) -> np.ndarray:
+    """Iteratively re-fit T on the correspondences within ``tau`` (GeoTransformer's LGR refinement)."""
+    for _ in range(rounds):
+        inl = residuals(T, P, Q) < tau
+        if inl.sum() < 3:
+            break
+        T_new = kabsch(P[inl], Q[inl], w[inl])
+        if np.allclose(T_new, T, atol=1e-9):
+            break
+        T = T_new
+    return T
+
+
+def _finish(T, P, Q, tau, method, n_hyp) -> Estimate:
+    inl = residuals(T, P, Q) < tau
+    n = int(inl.sum())
+    return Estimate(T, inl, n, n / max(len(P), 1), method, n_hyp)
+
+
+def lgr(
+    P: np.ndarray, Q: np.ndarray, scores: np.ndarray, group: np.ndarray, *, tau: float = 0.1, rounds: int = 5,
+    seeds: int = 100,
+) -> Estimate:
+    """Local-to-global registration.
+
+    Args:
+        P, Q (C, 3): corresponding points (source, target); scores (C,); group (C,): the superpoint
+            match of each correspondence (-1: none). tau: inlier distance (m). seeds: extra local
+            hypotheses from spatially compatible neighbourhoods (see :func:`compatibility_hypotheses`).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    w = np.asarray(scores, dtype=np.float64)
+    if len(P) < 3:
+        return Estimate(np.eye(4), np.zeros(len(P), bool), 0, 0.0, "lgr", 0)
+    groups, inv, counts = np.unique(group, return_inverse=True, return_counts=True)
+    keep = (counts >= 3) & (groups >= 0)  # group -1: correspondences that belong to no patch pair
+    if not keep.any() and seeds == 0:
+        T = kabsch(P, Q, w)
+        return _finish(refine_on_inliers(T, P, Q, w, tau, rounds), P, Q, tau, "lgr", 1)
+    # pad local correspondence sets to (G, L) and solve them all at once
+    G, L = len(groups), int(counts.max())
+    order = np.argsort(inv, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(len(order)) - starts[inv[order]]
+    Pl = np.zeros((G, L, 3))
+    Ql = np.zeros((G, L, 3))
+    Wl = np.zeros((G, L))
+    Pl[inv[order], rank] = P[order]
+    Ql[inv[order], rank] = Q[order]
+    Wl[inv[order], rank] = w[order] + 1e-9
+    Ts = kabsch_batched(Pl[keep], Ql[keep], Wl[keep])
+    if seeds > 0:
+        Ts = np.concatenate([Ts, compatibility_hypotheses(P, Q, w, tau=tau, seeds=seeds)], 0)
+    # global scoring: score-weighted inlier count over every correspondence
+    score = ((residuals(Ts, P, Q) < tau) * w[None]).sum(1)
+    cand = np.argsort(-score)[: min(8, len(Ts))]
+    best, best_val = None, -1.0
+    for c in cand:  # refine the few best and keep the one that explains the most after refinement
+        T = refine_on_inliers(Ts[c], P, Q, w, tau, rounds)
+        val = float(((residuals(T, P, Q) < tau) * w).sum())
+        if val > best_val:
+            best, best_val = T, val
+    return _finish(best, P, Q, tau, "lgr", len(Ts))
+
+
+def ransac(
+    P: np.ndarray, Q: np.ndarray, scores: np.ndarray, *, tau: float = 0.1, iterations: int = 50_000,
+    rounds: int = 5, seed: int = 0, batch: int = 2048, edge_ratio: float = 0.9, confidence: float = 0.999,
+) -> Estimate:
+    """RANSAC over correspondences, 3-point samples drawn by score, vectorized in batches."""
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    w = np.asarray(scores, dtype=np.float64)
+    n = len(P)
+    if n < 3:
+        return Estimate(np.eye(4), np.zeros(n, bool), 0, 0.0, "ransac", 0)
+    rng = np.random.default_rng(seed)
+    prob = (w + 1e-6) / (w + 1e-6).sum()
+    best_T, best_n, done, needed = np.eye(4), -1, 0, iterations
+    while done < min(iterations, needed):
+        b = min(batch, iterations - done)
+        idx = rng.choice(n, size=(b, 3), p=prob)
+        done += b
+        ps, qs = P[idx], Q[idx]
+        # Open3D's edge-length checker: pairwise distances must agree within edge_ratio
+        dp = np.linalg.norm(ps[:, [0, 1, 2]] - ps[:, [1, 2, 0]], axis=2)
+        dq = np.linalg.norm(qs[:, [0, 1, 2]] - qs[:, [1, 2, 0]], axis=2)
+        ok = np.all((np.minimum(dp, dq) >= edge_ratio * np.maximum(dp, dq)) & (dp > 1e-6), axis=1)
+        if not ok.any():
+            continue
+        Ts = kabsch_batched(ps[ok], qs[ok])
+        counts = (residuals(Ts, P, Q) < tau).sum(1)
+        k = int(counts.argmax())
+        if counts[k] > best_n:
+            best_n, best_T = int(counts[k]), Ts[k]
+            ratio = best_n / n
+            if ratio > 0:
+                needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - ratio**3, 1e-12))))
+    best_T = refine_on_inliers(best_T, P, Q, w, tau, rounds)
+    return _finish(best_T, P, Q, tau, "ransac", done)
+
+
+def compatibility_hypotheses(
+    P: np.ndarray, Q: np.ndarray, w: np.ndarray, *, tau: float = 0.1, seeds: int = 100, k: int = 24,
+    max_corr: int = 1000,
+) -> np.ndarray:
+    """Local hypotheses from spatial compatibility (rigid motions preserve distances, SC^2-PCR style).
+
+    Two correspondences are compatible when ``| ||p_i - p_j|| - ||q_i - q_j|| | < tau``. The ``seeds``
+    correspondences with the most (second-order) compatible partners each take their ``k`` most
+    compatible partners as a local set and fit a weighted Kabsch transform. These local sets need no
+    superpoint structure, so a hypothesis survives even when superpoint matching is weak (low overlap,
+    geometry-only clouds). Returns (H, 4, 4).
+    """
+    n = len(P)
+    if n < 3:
+        return np.zeros((0, 4, 4))
+    sel = np.argsort(-w, kind="stable")[:max_corr]
+    p, q, ww = P[sel], Q[sel], w[sel]
+    dp = _pdist(p)
+    dq = _pdist(q)
+    diff = np.abs(dp - dq)
+    C = np.clip(1.0 - (diff / tau) ** 2, 0.0, None)
+    C *= (dp > tau)  # pairs too close together constrain nothing
+    Cb = (C > 0).astype(np.float32)
+    sc2 = (Cb @ Cb) * Cb  # second-order compatibility
+    degree = sc2.sum(1)
+    s = np.argsort(-degree, kind="stable")[: min(seeds, len(sel))]
+    kk = min(k, len(sel))
+    nb = np.argpartition(-sc2[s], kk - 1, axis=1)[:, :kk]
+    nb[:, 0] = s  # the seed itself is always in its set
+    Ws = (C[s[:, None], nb] + (nb == s[:, None])) * ww[nb]
+    return kabsch_batched(p[nb], q[nb], Ws + 1e-9)
+
+
+def _pdist(x: np.ndarray) -> np.ndarray:
+    """All pairwise distances (N, N), via the Gram matrix (float32 is plenty at these scales)."""
+    x = x.astype(np.float32)
+    sq = (x * x).sum(1)
+    return np.sqrt(np.maximum(sq[:, None] + sq[None] - 2 * x @ x.T, 0))

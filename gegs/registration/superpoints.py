@@ -1,0 +1,46 @@
+"""Input conditioning and superpoints: dense level, superpoint partition, Gaussians (eq. 4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gegs.config import PreprocessConfig, SuperpointConfig
+from gegs.geometry.gaussians import GaussianSet, fit_gaussians
+from gegs.geometry.subsample import Partition, grid_subsample, partition
+from gegs.types import PointCloud
+
+
+@dataclass
+class SuperpointCloud:
+    """One side after the coarse stage's preprocessing.
+
+    Attributes:
+        xyz (N, 3), rgb (N, 3): the dense level (grid-subsampled input; grey when the input had no color).
+        has_color: whether rgb is real.
+        superpoints (K, 3): superpoint positions (coarsest grid level).
+        partition: dense points -> superpoints.
+        gaussians: one Gaussian per superpoint (eq. 4).
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    has_color: bool
+    superpoints: np.ndarray
+    partition: Partition
+    gaussians: GaussianSet
+
+
+def build_superpoints(cloud: PointCloud, pre: PreprocessConfig, sp: SuperpointConfig, seed: int = 0) -> SuperpointCloud:
+    """Dense level (grid subsample at ``pre.voxel``, capped at ``pre.max_points``), superpoints
+    (grid subsample at ``sp.voxel``), patches and their Gaussians."""
+    xyz, rgb, _ = grid_subsample(cloud.xyz, cloud.colors_or_grey(), pre.voxel)
+    if len(xyz) > pre.max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(xyz), pre.max_points, replace=False))
+        xyz, rgb = xyz[keep], rgb[keep]
+    sp_xyz, _, _ = grid_subsample(xyz, None, sp.voxel)
+    part = partition(xyz, sp_xyz, sp.patch_size)
+    g = fit_gaussians(xyz, rgb, part, normal_lambda=sp.normal_lambda, lambda_mode=sp.lambda_mode,
+                      min_scale=sp.min_scale, color_space=sp.color_space)
+    return SuperpointCloud(xyz, rgb, cloud.has_color, g.means.copy(), part, g)
