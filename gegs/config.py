@@ -68,7 +68,8 @@ class EstimatorConfig:
     method: str = _f("lgr", choices=("lgr", "ransac"), doc="lgr: GeoTransformer-style; ransac: Open3D-style sampling")
     inlier_threshold: float = _f(0.1, range=(0.01, 1.0), doc="point inlier distance (m) for hypothesis scoring")
     refine_iterations: int = _f(5, range=(0, 50), doc="LGR global refinement rounds on the inliers")
-    compatibility_seeds: int = _f(100, range=(0, 2000), doc="LGR: extra local hypotheses from spatial compatibility")
+    compatibility_seeds: int = _f(300, range=(0, 2000), doc="LGR: extra local hypotheses from spatial compatibility")
+    verify_cell: float = _f(0.03, range=(0.0, 1.0), doc="rank hypotheses by the overlap they create at this cell size (m); 0 = by correspondences")
     ransac_iterations: int = _f(50_000, range=(100, 1_000_000), doc="RANSAC samples (the paper's RANSAC-50k)")
     min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
     min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")
@@ -94,7 +95,7 @@ class GaussianRegistrationConfig:
             "H = sum A Sigma_j^-1 a b^T exactly as printed",
     )
     candidates: int = _f(4, range=(1, 64), doc="target Gaussians per source Gaussian in the softmax (nearest)")
-    max_iterations: int = _f(15, range=(1, 500), doc="iterations of eq. 6-9")
+    max_iterations: int = _f(10, range=(1, 500), doc="iterations of eq. 6-9")
     tolerance: float = _f(1e-4, range=(0.0, 1.0), doc="stop when the update's rotation (rad) + translation (m) is below")
     max_correction_deg: float = _f(10.0, range=(0.0, 180.0), doc="reject a refinement that rotates the seed more than this")
 

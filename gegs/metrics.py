@@ -66,7 +66,8 @@ def gt_correspondences(
     """Ground-truth correspondence set C*: source points whose nearest target point under ``T_gt``
     lies within ``radius``. Returns (src indices, tgt indices)."""
     src_in_tgt = _apply(T_gt, src_xyz)
-    d, j = cKDTree(np.asarray(tgt_xyz, dtype=np.float64)).query(src_in_tgt, k=1, workers=-1)
+    d, j = cKDTree(np.asarray(tgt_xyz, dtype=np.float64)).query(
+        src_in_tgt, k=1, distance_upper_bound=radius * (1 + 1e-9), workers=-1)
     keep = d <= radius
     return np.nonzero(keep)[0], j[keep]
 

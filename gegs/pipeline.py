@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gegs import metrics
 from gegs.config import RegistrationConfig
@@ -40,6 +39,7 @@ from gegs.registration.estimators import Estimate, lgr, ransac
 from gegs.registration.gaussian_reg import gaussian_registration
 from gegs.registration.matching import FPFHMatcher
 from gegs.registration.superpoints import SuperpointCloud, build_superpoints
+from gegs.registration.verify import OverlapVerifier
 from gegs.types import Pair
 
 
@@ -163,7 +163,8 @@ class Pipeline:
         check()
 
         # 3. robust hypothesis
-        est = self._estimate(m)
+        verify = OverlapVerifier(src.xyz, tgt.xyz, cell=cfg.estimator.verify_cell) if cfg.estimator.verify_cell > 0 else None
+        est = self._estimate(m, verify)
         t = lap("estimator", t)
         self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
@@ -173,7 +174,7 @@ class Pipeline:
         T_coarse = est.T
         details: dict[str, Any] = {"n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
                                    "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
-                                   "n_hypotheses": est.n_hypotheses}
+                                   "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap}
         gr = cfg.gaussian_registration
         if gr.enabled and est.n_inliers >= 3:
             g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
@@ -181,9 +182,8 @@ class Pipeline:
                                       weighting=gr.weighting, candidates=gr.candidates,
                                       max_iterations=gr.max_iterations, tolerance=gr.tolerance,
                                       max_correction_deg=gr.max_correction_deg)
-            tree = cKDTree(tgt.xyz)
-            f_seed = _fitness(tree, src.xyz, est.T, 1.5 * cfg.preprocess.voxel)
-            f_g = _fitness(tree, src.xyz, g.T, 1.5 * cfg.preprocess.voxel)
+            judge = verify or OverlapVerifier(src.xyz, tgt.xyz, cell=1.5 * cfg.preprocess.voxel)
+            f_seed, f_g = (float(f) for f in judge(np.stack([est.T, g.T])))
             kept = g.rejected is None and f_g >= f_seed
             details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
                                                 "fitness_seed": f_seed, "fitness": f_g, "kept": kept,
@@ -200,14 +200,14 @@ class Pipeline:
                                     est.method, timings, [], {}, details)
         return self._with_metrics(result, pair)
 
-    def _estimate(self, m) -> Estimate:
+    def _estimate(self, m, verify) -> Estimate:
         e = self.config.estimator
         method = self.config.coarse
         if method == "ransac":
             return ransac(m.src_xyz, m.tgt_xyz, m.scores, tau=e.inlier_threshold, iterations=e.ransac_iterations,
-                          rounds=e.refine_iterations, seed=e.seed)
+                          rounds=e.refine_iterations, seed=e.seed, verify=verify)
         return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
-                   seeds=e.compatibility_seeds)
+                   seeds=e.compatibility_seeds, verify=verify)
 
     def _success(self, est: Estimate) -> tuple[bool, str]:
         e = self.config.estimator
@@ -235,9 +235,3 @@ def register(pair: Pair, config: RegistrationConfig | None = None, observers=(),
 def _residual(T, P, Q):
     T = np.asarray(T, dtype=np.float64)
     return np.linalg.norm(np.asarray(P, dtype=np.float64) @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
-
-
-def _fitness(tree: cKDTree, xyz: np.ndarray, T: np.ndarray, radius: float) -> float:
-    x = np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-    d, _ = tree.query(x, k=1, distance_upper_bound=radius, workers=-1)
-    return float(np.mean(np.isfinite(d)))

@@ -50,7 +50,7 @@ class PointCloud:
             return self.rgb
         return np.full_like(self.xyz, 0.5)
 
-    def transformed(self, T: np.ndarray) -> "PointCloud":
+    def transformed(self, T: np.ndarray) -> PointCloud:
         """A copy with ``T`` (4x4) applied to the positions."""
         T = np.asarray(T, dtype=np.float64)
         xyz = (self.xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)

@@ -2,7 +2,7 @@
 # Set up a virtual environment for GeGS in .venv (idempotent).
 #
 #   bash scripts/setup.sh          # runtime
-#   bash scripts/setup.sh --dev    # + test tools (pytest, httpx, playwright) and Debian's Chromium
+#   bash scripts/setup.sh --dev    # + test tools (pytest, httpx, playwright, ruff)
 #
 # TORCH_SPEC picks the torch build (default torch==2.13.0: on this project's machines a CPU wheel on
 # local disk; elsewhere pip fetches that version for your platform). VENV picks the folder.
@@ -13,11 +13,10 @@ TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 DEV=0
 [ "${1:-}" = "--dev" ] && DEV=1
 
-# System libraries: Open3D's wheel links libusb-1.0 and libgomp; the browser tests need Chromium.
+# System libraries: Open3D's wheel links libusb-1.0 and libgomp.
 need=()
 ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0" || need+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q "libgomp.so.1" || need+=(libgomp1)
-if [ "$DEV" = 1 ] && [ ! -x /usr/bin/chromium ]; then need+=(chromium); fi
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing system packages: ${need[*]}"
@@ -31,6 +30,11 @@ fi
 if [ ! -x "$VENV/bin/python" ]; then
   python3 -m venv "$VENV"
 fi
+# Re-install only when pyproject.toml changed since the last successful set-up of this flavour.
+stamp="$VENV/.gegs-setup-$([ "$DEV" = 1 ] && echo dev || echo run)"
+if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then
+  exit 0
+fi
 PIP=("$VENV/bin/python" -m pip -q --disable-pip-version-check)
 "$VENV/bin/python" -c "import torch" 2>/dev/null || "${PIP[@]}" install "$TORCH_SPEC"
 if [ "$DEV" = 1 ]; then
@@ -38,4 +42,5 @@ if [ "$DEV" = 1 ]; then
 else
   "${PIP[@]}" install -e .
 fi
+touch "$stamp"
 echo "setup: ready ($VENV)"

@@ -48,7 +48,9 @@ def overlap_fraction(a: np.ndarray, b: np.ndarray, radius: float) -> float:
     """Fraction of points of ``a`` with a point of ``b`` within ``radius`` (both in one frame)."""
     if len(a) == 0 or len(b) == 0:
         return 0.0
-    d, _ = nearest(a, b)
+    # a bounded search: far-away points stop at the radius instead of looking for their true neighbour
+    d, _ = cKDTree(np.asarray(b, dtype=np.float64)).query(
+        np.asarray(a, dtype=np.float64), k=1, distance_upper_bound=radius * (1 + 1e-9), workers=-1)
     return float(np.mean(d <= radius))
 
 

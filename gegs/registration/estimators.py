@@ -11,6 +11,7 @@ Both return an :class:`Estimate` whose ``n_inliers`` / ``inlier_ratio`` feed the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ class Estimate:
     inlier_ratio: float
     method: str
     n_hypotheses: int
+    overlap: float | None = None  # the verifier's score of T, when one was used
 
 
 def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
@@ -57,8 +59,8 @@ def residuals(T: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """||T P - Q|| for hypotheses T (B, 4, 4) -> (B, N); or T (4, 4) -> (N,)."""
     if T.ndim == 2:
         return np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
-    X = np.einsum("bij,nj->bni", T[:, :3, :3], P) + T[:, None, :3, 3]
-    return np.linalg.norm(X - Q[None], axis=2)
+    X = P[None] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3] - Q[None]
+    return np.sqrt((X * X).sum(2))
 
 
 def refine_on_inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, w: np.ndarray, tau: float, rounds: int) -> np.ndarray:
@@ -82,7 +84,7 @@ def _finish(T, P, Q, tau, method, n_hyp) -> Estimate:
 
 def lgr(
     P: np.ndarray, Q: np.ndarray, scores: np.ndarray, group: np.ndarray, *, tau: float = 0.1, rounds: int = 5,
-    seeds: int = 100,
+    seeds: int = 100, verify: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Estimate:
     """Local-to-global registration.
 
@@ -90,6 +92,9 @@ def lgr(
         P, Q (C, 3): corresponding points (source, target); scores (C,); group (C,): the superpoint
             match of each correspondence (-1: none). tau: inlier distance (m). seeds: extra local
             hypotheses from spatially compatible neighbourhoods (see :func:`compatibility_hypotheses`).
+        verify: optional ``(H, 4, 4) -> (H,)`` overlap score (:class:`gegs.registration.verify.OverlapVerifier`);
+            when given it ranks the hypotheses (correspondence agreement breaks ties), because at low
+            overlap it is the far better judge.
     """
     P = np.asarray(P, dtype=np.float64)
     Q = np.asarray(Q, dtype=np.float64)
@@ -115,23 +120,39 @@ def lgr(
     Ts = kabsch_batched(Pl[keep], Ql[keep], Wl[keep])
     if seeds > 0:
         Ts = np.concatenate([Ts, compatibility_hypotheses(P, Q, w, tau=tau, seeds=seeds)], 0)
-    # global scoring: score-weighted inlier count over every correspondence
-    score = ((residuals(Ts, P, Q) < tau) * w[None]).sum(1)
-    cand = np.argsort(-score)[: min(8, len(Ts))]
-    best, best_val = None, -1.0
-    for c in cand:  # refine the few best and keep the one that explains the most after refinement
-        T = refine_on_inliers(Ts[c], P, Q, w, tau, rounds)
-        val = float(((residuals(T, P, Q) < tau) * w).sum())
-        if val > best_val:
-            best, best_val = T, val
-    return _finish(best, P, Q, tau, "lgr", len(Ts))
+    return _select(Ts, P, Q, w, tau, rounds, verify, "lgr")
+
+
+def _select(Ts, P, Q, w, tau, rounds, verify, method) -> Estimate:
+    """Rank hypotheses globally, refine the best few on their inliers, keep the best after refinement."""
+    agree = ((residuals(Ts, P, Q) < tau) * w[None]).sum(1)
+    agree_n = agree / max(float(agree.max()), 1e-12)
+    rank = agree_n if verify is None else verify(Ts) + 1e-3 * agree_n
+    cand = np.argsort(-rank)[: min(8, len(Ts))]
+    refined = np.stack([refine_on_inliers(Ts[c], P, Q, w, tau, rounds) for c in cand])
+    r_agree = ((residuals(refined, P, Q) < tau) * w[None]).sum(1) / max(float(agree.max()), 1e-12)
+    if verify is None:
+        r_rank = r_agree
+    else:
+        # refinement on correspondences may slide a pose off the surface: keep whichever overlaps more
+        r_rank = verify(refined) + 1e-3 * r_agree
+        keep_seed = rank[cand] > r_rank
+        refined[keep_seed] = Ts[cand[keep_seed]]
+        r_rank = np.maximum(r_rank, rank[cand])
+    best = refined[int(np.argmax(r_rank))]
+    est = _finish(best, P, Q, tau, method, len(Ts))
+    if verify is not None:
+        est.overlap = float(verify(best))
+    return est
 
 
 def ransac(
     P: np.ndarray, Q: np.ndarray, scores: np.ndarray, *, tau: float = 0.1, iterations: int = 50_000,
     rounds: int = 5, seed: int = 0, batch: int = 2048, edge_ratio: float = 0.9, confidence: float = 0.999,
+    verify: Callable[[np.ndarray], np.ndarray] | None = None, keep: int = 200,
 ) -> Estimate:
-    """RANSAC over correspondences, 3-point samples drawn by score, vectorized in batches."""
+    """RANSAC over correspondences, 3-point samples drawn by score, vectorized in batches. The ``keep``
+    hypotheses with the most inliers are ranked at the end like LGR's (by ``verify`` when given)."""
     P = np.asarray(P, dtype=np.float64)
     Q = np.asarray(Q, dtype=np.float64)
     w = np.asarray(scores, dtype=np.float64)
@@ -140,7 +161,8 @@ def ransac(
         return Estimate(np.eye(4), np.zeros(n, bool), 0, 0.0, "ransac", 0)
     rng = np.random.default_rng(seed)
     prob = (w + 1e-6) / (w + 1e-6).sum()
-    best_T, best_n, done, needed = np.eye(4), -1, 0, iterations
+    best_n, done, needed = 0, 0, iterations
+    pool_T, pool_n = np.zeros((0, 4, 4)), np.zeros(0)
     while done < min(iterations, needed):
         b = min(batch, iterations - done)
         idx = rng.choice(n, size=(b, 3), p=prob)
@@ -154,15 +176,18 @@ def ransac(
             continue
         Ts = kabsch_batched(ps[ok], qs[ok])
         counts = (residuals(Ts, P, Q) < tau).sum(1)
-        k = int(counts.argmax())
-        if counts[k] > best_n:
-            best_n, best_T = int(counts[k]), Ts[k]
-            ratio = best_n / n
-            if ratio > 0:
-                needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - ratio**3, 1e-12))))
-    best_T = refine_on_inliers(best_T, P, Q, w, tau, rounds)
-    return _finish(best_T, P, Q, tau, "ransac", done)
-
+        pool_T = np.concatenate([pool_T, Ts])
+        pool_n = np.concatenate([pool_n, counts])
+        top = np.argsort(-pool_n, kind="stable")[:keep]
+        pool_T, pool_n = pool_T[top], pool_n[top]
+        if pool_n[0] > best_n:
+            best_n = int(pool_n[0])
+            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - (best_n / n) ** 3, 1e-12))))
+    if len(pool_T) == 0:
+        return Estimate(np.eye(4), np.zeros(n, bool), 0, 0.0, "ransac", done)
+    est = _select(pool_T, P, Q, w, tau, rounds, verify, "ransac")
+    est.n_hypotheses = done
+    return est
 
 def compatibility_hypotheses(
     P: np.ndarray, Q: np.ndarray, w: np.ndarray, *, tau: float = 0.1, seeds: int = 100, k: int = 24,

@@ -94,7 +94,7 @@ def gaussian_registration(
     op_t = tgt.opacity.astype(np.float64)
     T = T0.copy()
     converged, it, n_active = False, 0, 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (read after the loop)
         R, t = T[:3, :3], T[:3, 3]
         m = mu_s @ R.T + t
         d_pos, j = tree.query(m, k=k, distance_upper_bound=gate, workers=-1)

@@ -1,0 +1,68 @@
+"""Hypothesis verification by geometric overlap.
+
+At low overlap most putative correspondences are wrong, so "how many correspondences agree" picks
+the wrong hypothesis often (measured on the 7-Scenes 3DLoMatch pairs: the correct hypothesis was
+among the candidates for 80% of pairs but chosen by correspondence count for only 38%). How much of
+the source lands on the target's surface is a far better judge (68%).
+
+The check must be cheap enough for hundreds of hypotheses, so it is an occupancy lookup, not a
+KD-tree query: the target's occupied cells, dilated by one cell (so the tolerance is ~1-2 cells), in
+a dense boolean grid over the target's bounding box (a sorted-key hash when the box is too large);
+a sample of source points is moved by every hypothesis at once and looked up.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_MAX_DENSE_CELLS = 30_000_000
+
+
+class OverlapVerifier:
+    """``verifier(Ts)``: fraction of (sampled) source points that land in occupied target cells.
+
+    Args:
+        src_xyz (N, 3), tgt_xyz (M, 3): clouds in their own frames.
+        cell: cell size (m); points within ~cell of the target surface count.
+        n_samples: source points sampled (deterministically) for the test.
+    """
+
+    def __init__(self, src_xyz: np.ndarray, tgt_xyz: np.ndarray, cell: float = 0.05, n_samples: int = 1000,
+                 seed: int = 0) -> None:
+        self.cell = float(cell)
+        src = np.asarray(src_xyz, dtype=np.float64)
+        if len(src) > n_samples:
+            src = src[np.random.default_rng(seed).choice(len(src), n_samples, replace=False)]
+        self.sample = src
+        c = np.floor(np.asarray(tgt_xyz, dtype=np.float64) / self.cell).astype(np.int64)
+        self.lo = c.min(0) - 1
+        c = c - self.lo
+        self.dims = c.max(0) + 2
+        flat = np.unique((c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2])
+        offs = np.array([(dx * self.dims[1] + dy) * self.dims[2] + dz
+                         for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)])
+        keys = np.unique((flat[:, None] + offs[None]).ravel())
+        n_cells = int(np.prod(self.dims))
+        if n_cells <= _MAX_DENSE_CELLS:
+            self.grid = np.zeros(n_cells, dtype=bool)
+            self.grid[keys] = True
+            self.keys = None
+        else:
+            self.grid = None
+            self.keys = keys
+
+    def __call__(self, Ts: np.ndarray) -> np.ndarray:
+        Ts = np.asarray(Ts, dtype=np.float64)
+        single = Ts.ndim == 2
+        Ts = Ts[None] if single else Ts
+        X = self.sample @ Ts[:, :3, :3].transpose(0, 2, 1) + Ts[:, None, :3, 3]
+        c = np.floor(X / self.cell).astype(np.int64) - self.lo
+        inside = np.all((c >= 0) & (c < self.dims), axis=2)
+        k = np.where(inside, (c[..., 0] * self.dims[1] + c[..., 1]) * self.dims[2] + c[..., 2], 0)
+        if self.grid is not None:
+            hit = self.grid[k]
+        else:
+            pos = np.clip(np.searchsorted(self.keys, k), 0, len(self.keys) - 1)
+            hit = self.keys[pos] == k
+        fit = (hit & inside).mean(1)
+        return fit[0] if single else fit
