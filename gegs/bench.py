@@ -39,7 +39,7 @@ class Row:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _runner(method: str) -> Callable[[Pair], tuple[np.ndarray, float, bool | None, dict]]:
+def _runner(method: str, config: dict | None = None) -> Callable[[Pair], tuple[np.ndarray, float, bool | None, dict]]:
     if method == "fpfh_ransac":
         from gegs.baselines import fpfh_ransac
 
@@ -51,7 +51,7 @@ def _runner(method: str) -> Callable[[Pair], tuple[np.ndarray, float, bool | Non
     from gegs.config import RegistrationConfig
     from gegs.pipeline import Pipeline
 
-    cfg = RegistrationConfig()
+    cfg = RegistrationConfig.from_dict(config)
     if method == "gegs_ransac":
         cfg.coarse = "ransac"
     elif method == "gegs_no_gaussian":
@@ -69,9 +69,10 @@ def _runner(method: str) -> Callable[[Pair], tuple[np.ndarray, float, bool | Non
 
 
 def run_benchmark(pairs: Iterable[Pair], methods: Iterable[str] = ("gegs", "fpfh_ransac"),
-                  progress: Callable[[int, Pair], None] | None = None) -> list[Row]:
-    """Run every method on every pair (methods interleaved per pair, so machine load hits all alike)."""
-    runners = {m: _runner(m) for m in methods}
+                  progress: Callable[[int, Pair], None] | None = None, config: dict | None = None) -> list[Row]:
+    """Run every method on every pair (methods interleaved per pair, so machine load hits all alike).
+    ``config`` (a RegistrationConfig dict) applies to every GeGS method."""
+    runners = {m: _runner(m, config) for m in methods}
     rows: list[Row] = []
     for k, p in enumerate(pairs):
         if progress:

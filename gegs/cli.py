@@ -211,7 +211,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc="bench", unit="pair", file=sys.stderr, disable=not sys.stderr.isatty())
-    rows = bench.run_benchmark(pairs, methods, progress=lambda k, p: bar.update(1 if k else 0))
+    config = json.loads(Path(args.config).read_text()) if args.config else None
+    rows = bench.run_benchmark(pairs, methods, progress=lambda k, p: bar.update(1 if k else 0), config=config)
     bar.close()
     summary = bench.summarize(rows)
     print(bench.format_table(summary))
@@ -258,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", help="shared data folder (default: $GEGS_SHARED_DATA or ../shared/data)")
     s.add_argument("--min-overlap", type=float, default=0.1, help="7-Scenes: smallest overlap kept")
     s.add_argument("--limit", type=int, help="7-Scenes: evenly spaced subset of this many pairs")
+    s.add_argument("--config", metavar="JSON", help="config overrides for the GeGS methods (a JSON file)")
     s.add_argument("--json", metavar="OUT", help="write per-pair rows and the summary")
     s.set_defaults(func=cmd_bench)
     return p

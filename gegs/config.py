@@ -50,7 +50,8 @@ class SuperpointConfig:
 class FPFHMatcherConfig:
     """The training-free matcher (``--matcher fpfh``): FPFH + color descriptors."""
 
-    voxel: float = _f(0.05, range=(0.01, 1.0), doc="descriptor level voxel (m); Open3D's tutorial uses 5 cm")
+    voxel: float = _f(0.06, range=(0.01, 1.0),
+                      doc="descriptor level voxel (m); Open3D's tutorial uses 5 cm, 6 cm is ~1.5x faster at the same RR here")
     normal_radius: float = _f(2.0, range=(1.0, 5.0), doc="normal radius, in voxels")
     feature_radius: float = _f(5.0, range=(2.0, 10.0), doc="FPFH radius, in voxels")
     color_bins: int = _f(6, range=(0, 32), doc="bins per HSV channel of the color histogram (0 = geometry only)")
@@ -63,13 +64,13 @@ class FPFHMatcherConfig:
 
 @dataclass
 class EstimatorConfig:
-    """Robust pose hypotheses from correspondences: LGR (local-to-global) or RANSAC."""
+    """Robust pose hypotheses from correspondences (which estimator: ``RegistrationConfig.coarse``)."""
 
-    method: str = _f("lgr", choices=("lgr", "ransac"), doc="lgr: GeoTransformer-style; ransac: Open3D-style sampling")
     inlier_threshold: float = _f(0.1, range=(0.01, 1.0), doc="point inlier distance (m) for hypothesis scoring")
     refine_iterations: int = _f(5, range=(0, 50), doc="LGR global refinement rounds on the inliers")
     compatibility_seeds: int = _f(300, range=(0, 2000), doc="LGR: extra local hypotheses from spatial compatibility")
     verify_cell: float = _f(0.03, range=(0.0, 1.0), doc="rank hypotheses by the overlap they create at this cell size (m); 0 = by correspondences")
+    agreement_weight: float = _f(0.3, range=(0.0, 2.0), doc="hypothesis rank = overlap * agreement^w (0: overlap alone)")
     ransac_iterations: int = _f(50_000, range=(100, 1_000_000), doc="RANSAC samples (the paper's RANSAC-50k)")
     min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
     min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")
@@ -106,7 +107,9 @@ class RegistrationConfig:
 
     device: str = _f("cpu", doc="torch device for the learned parts and rendering")
     matcher: str = _f("fpfh", choices=("fpfh", "learned"), doc="superpoint matcher")
-    coarse: str = _f("lgr", choices=("lgr", "ransac", "none"), doc="'none' skips the coarse stage (use with init)")
+    coarse: str = _f("lgr", choices=("lgr", "ransac", "none"),
+                     doc="robust estimator: 'lgr' (GeoTransformer-style local-to-global) or 'ransac'; 'none' skips "
+                         "the coarse stage (use with init)")
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
     fpfh: FPFHMatcherConfig = field(default_factory=FPFHMatcherConfig)

@@ -205,9 +205,10 @@ class Pipeline:
         method = self.config.coarse
         if method == "ransac":
             return ransac(m.src_xyz, m.tgt_xyz, m.scores, tau=e.inlier_threshold, iterations=e.ransac_iterations,
-                          rounds=e.refine_iterations, seed=e.seed, verify=verify)
+                          rounds=e.refine_iterations, seed=e.seed, verify=verify,
+                          agreement_weight=e.agreement_weight)
         return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
-                   seeds=e.compatibility_seeds, verify=verify)
+                   seeds=e.compatibility_seeds, verify=verify, agreement_weight=e.agreement_weight)
 
     def _success(self, est: Estimate) -> tuple[bool, str]:
         e = self.config.estimator

@@ -135,3 +135,36 @@ def test_config_ranges_and_round_trip():
                 {"coarse": "icp"}, {"nope": 1}, {"estimator": {"min_inliers": "many"}}):
         with pytest.raises(ConfigError):
             RegistrationConfig.from_dict(bad)
+
+
+def test_overlap_verifier_prefers_the_true_pose():
+    from gegs.registration.verify import OverlapVerifier
+
+    rng = np.random.default_rng(5)
+    u = rng.random((8000, 2)) * 2
+    pts = np.c_[u, 0.3 * np.sin(3 * u[:, 0]) * np.cos(2 * u[:, 1])]  # a wavy surface
+    T_gt = make_T(random_rotation(rng, 0.5), [0.3, 0.1, -0.2])
+    tgt = pts @ T_gt[:3, :3].T + T_gt[:3, 3]
+    v = OverlapVerifier(pts, tgt, cell=0.03)
+    wrong = [perturb(T_gt, rng, a, a / 50) for a in (2.0, 5.0, 20.0)]
+    scores = v(np.stack([T_gt, *wrong]))
+    assert scores[0] > 0.95
+    assert np.all(np.diff(scores) < 0)  # further off, less overlap
+    assert v(make_T(t=[100, 0, 0])) == 0.0  # far outside the target's box: no hit, no error
+    # the hash fallback (huge boxes) agrees with the dense grid
+    import gegs.registration.verify as V
+
+    old, V._MAX_DENSE_CELLS = V._MAX_DENSE_CELLS, 0
+    try:
+        np.testing.assert_allclose(OverlapVerifier(pts, tgt, cell=0.03)(np.stack([T_gt, *wrong])), scores)
+    finally:
+        V._MAX_DENSE_CELLS = old
+
+
+def test_compatibility_hypotheses_find_a_small_consistent_set():
+    from gegs.registration.estimators import compatibility_hypotheses
+
+    P, Q, T = _corr_problem(n_in=30, n_out=470)  # 6% inliers
+    Hs = compatibility_hypotheses(P, Q, np.ones(len(P)), tau=0.05, seeds=50)
+    errs = [rre(H, T) + 100 * rte(H, T) for H in Hs]
+    assert min(errs) < 2.0
