@@ -87,10 +87,13 @@ def colored_icp(
         sd, td = s.voxel_down_sample(radius), t.voxel_down_sample(radius)
         for p in (sd, td):
             p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius * 2, max_nn=30))
-        res = reg.registration_colored_icp(
-            sd, td, radius, T, reg.TransformationEstimationForColoredICP(),
-            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
-        )
+        try:
+            res = reg.registration_colored_icp(
+                sd, td, radius, T, reg.TransformationEstimationForColoredICP(),
+                reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
+            )
+        except RuntimeError:  # Open3D raises when no correspondence is within the radius: it failed
+            return BaselineResult(T, time.perf_counter() - t0, 0.0, float("inf"), "open3d_colored_icp")
         T = np.asarray(res.transformation).copy()
     return BaselineResult(T, time.perf_counter() - t0, float(res.fitness), float(res.inlier_rmse),
                           "open3d_colored_icp")

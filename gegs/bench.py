@@ -4,10 +4,13 @@ Speed and accuracy targets live here, never in timed unit tests. Every table rep
 RR, median RRE/RTE and time per pair, so ratios are measured against a baseline from the same run.
 
 Methods:
-- ``gegs``: the coarse pipeline with its defaults (LGR + Gaussian superpoint registration).
+- ``gegs``: the coarse stage with its defaults (LGR + Gaussian superpoint registration), fine stage off.
 - ``gegs_ransac``: the same with the RANSAC estimator.
 - ``gegs_no_gaussian``: ablation without eq. 6-9 (the estimator's pose is the coarse pose).
 - ``fpfh_ransac``: Open3D FPFH + RANSAC, the tutorial's settings (:mod:`gegs.baselines`).
+- ``gegs_fine`` / ``gegs_fine_geo``: coarse + the fine stage (photometric + geometric / geometric only).
+- ``gegs_colored_icp``: the GeGS coarse pose refined by Open3D multi-scale colored ICP (the fine
+  stage's baseline, from the same start). Its time is the colored ICP alone, ``extra`` has the total.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ import numpy as np
 from gegs import metrics
 from gegs.types import Pair
 
-METHODS = ("gegs", "gegs_ransac", "gegs_no_gaussian", "fpfh_ransac")
+METHODS = ("gegs", "gegs_ransac", "gegs_no_gaussian", "fpfh_ransac", "gegs_fine", "gegs_fine_geo",
+           "gegs_colored_icp")
 
 
 @dataclass
@@ -52,17 +56,34 @@ def _runner(method: str, config: dict | None = None) -> Callable[[Pair], tuple[n
     from gegs.pipeline import Pipeline
 
     cfg = RegistrationConfig.from_dict(config)
+    cfg.fine.enabled = False  # the coarse methods compare the coarse stage alone
     if method == "gegs_ransac":
         cfg.coarse = "ransac"
     elif method == "gegs_no_gaussian":
         cfg.gaussian_registration.enabled = False
+    elif method in ("gegs_fine", "gegs_fine_geo"):
+        cfg.fine.enabled = True
+        cfg.fine.photometric = method == "gegs_fine"
+    elif method == "gegs_colored_icp":
+        cfg.fine.enabled = False
+        from gegs.baselines import colored_icp
+
+        pipe = Pipeline(cfg)
+
+        def run_cicp(p: Pair):
+            r = pipe.run(p)
+            b = colored_icp(p.src, p.tgt, r.transform)
+            return b.T, b.seconds, r.success, {"total_with_coarse": b.seconds + r.timings["total"]}
+
+        return run_cicp
     elif method != "gegs":
         raise ValueError(f"unknown method {method!r} (expected one of {METHODS})")
     pipe = Pipeline(cfg)
 
     def run(p: Pair):
         r = pipe.run(p)
-        extra = {"n_inliers": r.n_inliers, "inlier_ratio": r.inlier_ratio, "reason": r.reason}
+        extra = {"n_inliers": r.n_inliers, "inlier_ratio": r.inlier_ratio, "reason": r.reason,
+                 "fine_seconds": r.timings.get("fine")}
         return r.transform, r.timings["total"], r.success, extra  # metrics (after the run) are not timed
 
     return run

@@ -150,6 +150,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     cfg.device = args.device
     if args.no_gaussian:
         cfg.gaussian_registration.enabled = False
+    if args.no_fine:
+        cfg.fine.enabled = False
+    if args.photo:
+        cfg.fine.photometric = True
     try:
         import torch
 
@@ -246,7 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--coarse", choices=["lgr", "ransac", "none"], default="lgr",
                    help="robust estimator, or 'none' to skip the coarse stage (needs --init)")
     s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")
-    s.add_argument("--init", metavar="FILE", help="4x4 start pose (text)")
+    s.add_argument("--no-fine", action="store_true", help="coarse stage only")
+    s.add_argument("--photo", action="store_true", help="add the photometric term (eq. 10) to the fine stage")
+    s.add_argument("--init", metavar="FILE", help="4x4 start pose (text); with --coarse none the fine stage starts there")
     s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
     s.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -102,6 +102,36 @@ class GaussianRegistrationConfig:
 
 
 @dataclass
+class FineConfig:
+    """Fine registration, eq. 10-17 (``gegs.registration.fine``): photometric + geometric, LM on SE(3)."""
+
+    enabled: bool = _f(True, doc="run the fine stage after a successful coarse one")
+    lambda_p: float = _f(0.1, range=(0.1, 1.0), doc="eq. 11 weight of the photometric term")
+    gamma_d: float = _f(2.0, range=(1.0, 3.0), doc="eq. 10 depth-gap sensitivity")
+    depth_units: str = _f("voxel", choices=("voxel", "metric"), doc="eq. 10 d_i in level voxels (default) or metres")
+    color_correction: str = _f("affine", choices=("affine", "gain", "none"),
+                               doc="per-view, per-channel exposure correction of the source render")
+    levels: tuple = _f((0.08, 0.04, 0.02, 0.01), doc="voxel (m) of each coarse-to-fine level")
+    iterations: tuple = _f((10, 8, 6, 4), doc="LM iterations per level")
+    superpoints_first: bool = _f(True, doc="the first level renders the coarse stage's superpoint Gaussians")
+    render_voxel_min: float = _f(0.02, range=(0.005, 1.0), doc="dense render Gaussians at least this far apart (m)")
+    n_views: int = _f(4, range=(1, 6), doc="virtual cameras")
+    max_image: int = _f(96, range=(16, 1024), doc="largest rendered image side (px)")
+    sigma_photo: float = _f(0.05, range=(1e-3, 1.0), doc="color residual scale")
+    max_geo_points: int = _f(30_000, range=(100, 10_000_000), doc="source points per level in the geometric term (random subset)")
+    huber: float = _f(1.0, range=(0.01, 100.0), doc="Huber threshold of the point-to-plane residual, in voxels")
+    gate: float = _f(3.0, range=(1.0, 20.0), doc="correspondence distance, in level voxels")
+    first_gate: float = _f(0.5, range=(0.0, 5.0), doc="at least this correspondence distance (m) on the first level")
+    mutual_levels: str = _f("last", choices=("all", "last", "none"), doc="levels that keep mutual nearest neighbours only")
+    photo_levels: str = _f("all_but_last", choices=("all", "all_but_last"), doc="levels with the photometric term")
+    tolerance: float = _f(1e-5, range=(0.0, 1.0), doc="a level ends when a step is below this (rad + m)")
+    photometric: bool = _f(False, doc="use L_photo (eq. 10). Off by default for now: on the shared pairs it "
+                                      "does not yet beat the geometric term alone and costs ~3x the time")
+    record_renders: bool = _f(True, doc="attach each view's source/target renders to RefineStep events")
+    device: str = _f("cpu", doc="torch device for rendering (set from RegistrationConfig.device)")
+
+
+@dataclass
 class RegistrationConfig:
     """The whole pipeline's configuration (coarse stage; the fine stage adds its own block)."""
 
@@ -115,6 +145,7 @@ class RegistrationConfig:
     fpfh: FPFHMatcherConfig = field(default_factory=FPFHMatcherConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     gaussian_registration: GaussianRegistrationConfig = field(default_factory=GaussianRegistrationConfig)
+    fine: FineConfig = field(default_factory=FineConfig)
 
     # ------------------------------------------------------------------ (de)serialization
     def to_dict(self) -> dict:
@@ -128,6 +159,9 @@ class RegistrationConfig:
 
     def validate(self) -> RegistrationConfig:
         _validate(self, "")
+        if len(self.fine.levels) != len(self.fine.iterations):
+            raise ConfigError(f"config fine.iterations: one count per level expected ({len(self.fine.levels)}), "
+                              f"got {len(self.fine.iterations)}")
         return self
 
 
@@ -143,6 +177,10 @@ def _from_dict(cls, d: dict, prefix: str):
         sub = f.default_factory if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
         if sub is not None and dataclasses.is_dataclass(sub):
             kwargs[k] = _from_dict(sub, v, f"{prefix}.{k}")
+        elif isinstance(f.default, tuple):
+            if not isinstance(v, (list, tuple)):
+                raise ConfigError(f"config{prefix}.{k}: expected a list, got {v!r}")
+            kwargs[k] = tuple(v)
         else:
             kwargs[k] = v
     return cls(**kwargs)
@@ -156,6 +194,10 @@ def _validate(obj, prefix: str) -> None:
             _validate(v, name)
             continue
         default = f.default
+        if isinstance(default, tuple):
+            if not isinstance(v, tuple) or not all(isinstance(x, (int, float)) and x > 0 for x in v):
+                raise ConfigError(f"config {name}: expected a list of positive numbers, got {v!r}")
+            continue
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise ConfigError(f"config {name}: expected true/false, got {v!r}")

@@ -4,7 +4,7 @@
          -> superpoint / point matching               Correspondences, Attention
          -> robust hypothesis (LGR | RANSAC)          CoarsePose(method='lgr'|'ransac')
          -> Gaussian superpoint registration (6-9)    CoarsePose(method='gaussian')
-         -> [fine refinement, eq. 10-17: its own issue]
+         -> fine refinement (eq. 10-17, optional)       RefineStep x iterations
          -> RegistrationResult                        Finished | Failed
 
 Inference never reads ``pair.T_gt``; when it is known, the result carries metrics and the
@@ -13,6 +13,7 @@ correspondence events carry inlier masks (for the viewers), computed after the f
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import uuid
@@ -33,6 +34,7 @@ from gegs.events import (
     Finished,
     Observer,
     PairLoaded,
+    RefineStep,
     SuperpointGaussians,
 )
 from gegs.registration.estimators import Estimate, lgr, ransac
@@ -128,6 +130,7 @@ class Pipeline:
                 raise ConfigError("coarse 'none' needs a start pose (init)")
             T = np.asarray(init, dtype=np.float64)
             result = RegistrationResult(T, T, True, "coarse stage skipped; start pose given", 0, 0.0, "init")
+            self._fine(pair, result, None, rid, cancel, timings)
             timings["total"] = time.perf_counter() - t_start
             result.timings = timings
             return self._with_metrics(result, pair)
@@ -195,10 +198,35 @@ class Pipeline:
             t = lap("gaussian_registration", t)
 
         ok, reason = self._success(est)
-        timings["total"] = time.perf_counter() - t_start
         result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
                                     est.method, timings, [], {}, details)
+        if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
+            self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings)
+        timings["total"] = time.perf_counter() - t_start
         return self._with_metrics(result, pair)
+
+    def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings) -> None:
+        """Run the fine stage from ``result.transform``, emitting one RefineStep per iteration."""
+        from gegs.registration.fine import refine
+
+        fc = dataclasses.replace(self.config.fine, device=self.config.device)
+        t0 = time.perf_counter()
+
+        def on_step(info, images):
+            self.emit(RefineStep(run_id=rid, iteration=info["iteration"], T=np.asarray(info["T"]),
+                                 loss_photo=info["loss_photo"], loss_geo=info["loss_geo"],
+                                 loss_total=info["loss_total"], renders=images))
+
+        fr = refine(pair.src.xyz, pair.src.colors_or_grey(), pair.tgt.xyz, pair.tgt.colors_or_grey(),
+                    result.transform, fc, superpoints=superpoints, on_step=on_step,
+                    should_stop=(lambda: cancel.is_set()) if cancel is not None else None)
+        if cancel is not None and cancel.is_set():
+            raise Cancelled("cancelled")
+        result.transform = fr.T
+        result.iterations = fr.iterations
+        result.details["fine"] = {"converged": fr.converged, "reason": fr.reason, "loss_start": fr.loss_start,
+                                  "loss_final": fr.loss_final, "n_iterations": len(fr.iterations)}
+        timings["fine"] = time.perf_counter() - t0
 
     def _estimate(self, m, verify) -> Estimate:
         e = self.config.estimator

@@ -87,8 +87,9 @@ def test_coarse_none_uses_the_start_pose_and_learned_is_refused(pairs_dir):
     from gegs.config import RegistrationConfig
 
     cfg = RegistrationConfig(coarse="none")
-    res = Pipeline(cfg).run(pair, init=pair.T_gt)
-    np.testing.assert_allclose(res.transform, pair.T_gt)
+    res = Pipeline(cfg).run(pair, init=pair.T_gt)  # the fine stage alone, from the given start
+    np.testing.assert_allclose(res.coarse_transform, pair.T_gt)
+    assert res.metrics["rre_deg"] < 0.05 and res.metrics["rte_m"] < 0.002
     with pytest.raises(ConfigError, match="not available yet"):
         Pipeline(RegistrationConfig(matcher="learned"))
     with pytest.raises(ConfigError, match="start pose"):

@@ -1261,3 +1261,36 @@ def make_pair(config: SynthConfig | None = None, **overrides: Any) -> Pair:
 def demo_pair() -> Pair:
     """The app's built-in demo: a fixed-seed pair at 50% overlap, ~30-60k points per side."""
     return make_pair(SynthConfig(overlap=DEMO_OVERLAP, seed=DEMO_SEED))
+
+
+def flat_wall_pair(seed: int = 0, n_points: int = 40_000, size: tuple[float, float] = (3.0, 2.0),
+                   distance: float = 2.0, slide: tuple[float, float] = (0.06, -0.04), spin_deg: float = 2.0,
+                   depth_noise: float = 0.001) -> tuple[Pair, np.ndarray]:
+    """A textured flat wall scanned twice with different sampling: geometry alone cannot tell where
+    on the wall the source sits (two translations and the in-plane rotation are free); color can.
+
+    Returns the pair (T_gt = identity: both scans in one frame) and a start pose slid along the wall
+    by ``slide`` (m) and spun by ``spin_deg`` about the wall's normal, for refinement tests.
+    """
+    rng = np.random.default_rng(seed)
+    w, h = size
+    sd = _seed_of(rng)
+
+    def scan_wall(k: int) -> PointCloud:
+        r = np.random.default_rng([seed, k])
+        uv = (r.random((n_points, 2)) - 0.5) * np.array([w, h])
+        xyz = np.c_[uv, distance + depth_noise * r.standard_normal(n_points)]
+        p = np.c_[uv, np.zeros(n_points)]
+        rgb = np.stack([0.15 + 0.7 * fbm(p, 1.2, sd + c, octaves=3) for c in range(3)], 1)
+        return PointCloud(xyz.astype(np.float32), np.clip(rgb, 0, 1).astype(np.float32), name=f"wall_{k}")
+
+    src, tgt = scan_wall(1), scan_wall(2)
+    a = np.radians(spin_deg)
+    c, s = np.cos(a), np.sin(a)
+    center = np.array([0.0, 0.0, distance])
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    T0 = np.eye(4)
+    T0[:3, :3] = R
+    T0[:3, 3] = center - R @ center + np.array([slide[0], slide[1], 0.0])
+    meta = {"dataset": "gegs synthetic flat wall", "seed": seed, "gt_kind": "exact (synthetic)", "has_rgb": True}
+    return Pair(src, tgt, np.eye(4), meta, name=f"flat_wall_s{seed}"), T0

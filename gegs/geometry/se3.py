@@ -97,3 +97,21 @@ def quat_from_R(R: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """3-vector -> skew-symmetric matrix with hat(w) @ x == cross(w, x)."""
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=np.float64)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Exponential map of a twist xi = (omega, v) (rotation first) -> 4x4 (paper eq. 12-13)."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(6)
+    w, v = xi[:3], xi[3:]
+    th = float(np.linalg.norm(w))
+    W = hat(w)
+    if th < 1e-10:
+        Vm = np.eye(3) + 0.5 * W
+    else:
+        Vm = np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)
+    return make_T(so3_exp(w), Vm @ v)

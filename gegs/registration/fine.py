@@ -1,0 +1,369 @@
+"""Fine registration: photometric + geometric refinement of the pose on SE(3) (paper Sec. 3.2, A.1).
+
+    L_total = L_geo + lambda_p * L_photo                                       (eq. 11)
+    L_photo = sum_i w_i || f(G_src, C) - f(G_tgt, C) ||^2, w_i = exp(-gamma_d d_i)  (eq. 10)
+
+Both clouds' Gaussians are rendered from the same virtual cameras ``C`` (:mod:`gegs.render.cameras`)
+with the differentiable rasterizer (:func:`gegs.render.rasterize`); the source is moved by the current
+pose. The pose is updated by left-perturbation twists ``T <- exp(xi^) T`` (eq. 12-17) with
+Levenberg-Marquardt on the 6 parameters.
+
+Which Gaussians each term uses:
+
+- ``L_geo``: point-to-plane distances on mutual nearest neighbours between the *dense* points
+  (grid-subsampled per level; the last level at ``levels[-1]``, 1 cm by default), normals of the
+  target. This is what makes the result precise.
+- ``L_photo``: the first level renders the coarse stage's *superpoint* Gaussians (eq. 4), the others a
+  *dense* set, one flat Gaussian per point of the level (std ``0.6 v`` in-plane, ``0.1 v`` along the
+  normal), at least ``render_voxel_min`` apart. Superpoint Gaussians are too blurry to be precise but
+  widen the basin; dense ones are sharp.
+
+Readings of the gaps (each behind a config flag):
+
+- eq. 10's ``d_i`` ("pixel distance between the source and target") is read as the gap between the two
+  renders' expected depths at pixel i, in units of the level's voxel (``depth_units='voxel'``; with
+  metres, gamma_d in [1, 3] would weigh a 5 cm gap and a 0 cm gap alike); the weight and the overlap
+  mask (both alphas > 0.5) are held fixed within an iteration (stopped gradient).
+- Exposure: real Kinect pairs change gain per channel (0.73-1.4 in 7-Scenes), so the source render is
+  mapped to the target's colors by a per-view, per-channel affine ``a I + b`` solved in closed form on
+  the masked pixels (``color_correction='affine'``; 'gain' drops b, 'none' is the literal eq. 10).
+- Scale: eq. 11 adds losses of different units, so each is normalized: point-to-plane residuals by the
+  level voxel, color residuals by ``sigma_photo``, each averaged over its terms; lambda_p then means
+  what the paper's range [0.1, 1] suggests.
+
+The photometric Jacobian is the direct-alignment one: moving the source by ``xi`` moves the rendered
+source image by the optical flow of the surface point seen at each pixel (back-projected at the
+rendered depth), so ``dI/dxi = -grad(I) . du/dX . R_view . [-[x]_x, I]``. It needs one render per view
+and iteration and no backward pass; :func:`photometric_gradient_autograd` computes the same gradient
+through the rasterizer's backward for checking (and for the Adam solver).
+
+Stopping: a level ends when the step is below ``tolerance`` or after its iterations; a step that raises
+the loss is rejected (LM damping grows). The result is the pose with the lowest loss seen at the last
+level, and never one whose loss is above the start's (the start is kept then).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from gegs.config import FineConfig
+from gegs.geometry.gaussians import GaussianSet
+from gegs.geometry.se3 import rotation_angle, se3_exp
+from gegs.geometry.subsample import grid_subsample
+from gegs.render.cameras import Views, overlap_points, overlap_views
+from gegs.render.rasterize import rasterize
+
+
+@dataclass
+class Level:
+    voxel: float
+    src_xyz: np.ndarray
+    tgt_xyz: np.ndarray
+    tgt_normals: np.ndarray
+    src_tree: cKDTree
+    tgt_tree: cKDTree
+    gs_src: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None  # means, covs, colors, opacities
+    gs_tgt: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None  # (None: no photometric term here)
+    render_sigma: float
+
+
+@dataclass
+class FineResult:
+    T: np.ndarray
+    iterations: list[dict[str, Any]] = field(default_factory=list)
+    converged: bool = False
+    reason: str = ""
+    loss_start: float = float("nan")
+    loss_final: float = float("nan")
+
+
+# ------------------------------------------------------------------------------------- helpers
+def _normals(xyz: np.ndarray, radius: float) -> np.ndarray:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    return np.asarray(pcd.normals, dtype=np.float64)
+
+
+def point_gaussians(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, voxel: float,
+                    opacity: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One flat Gaussian per point: std 0.6 v in the tangent plane, 0.1 v along the normal."""
+    st, sn = 0.6 * voxel, 0.1 * voxel
+    nn = np.einsum("ki,kj->kij", normals, normals)
+    cov = st**2 * (np.eye(3)[None] - nn) + sn**2 * nn
+    return (xyz.astype(np.float32), cov.astype(np.float32), rgb.astype(np.float32),
+            np.full(len(xyz), opacity, np.float32))
+
+
+def _as_render_set(g: GaussianSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return g.means, g.covariances, g.rgb, np.maximum(g.opacity, 0.3).astype(np.float32)
+
+
+def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
+                 superpoints: tuple[GaussianSet, GaussianSet] | None = None) -> list[Level]:
+    """Per level: grid-subsampled points (the source capped at ``max_geo_points``), target normals,
+    KD-trees and, when the photometric term will use them, the Gaussians to render."""
+    levels = []
+    n = len(s.levels)
+    for k, v in enumerate(s.levels):
+        sx, sc, _ = grid_subsample(src_xyz, src_rgb, v)
+        tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
+        if len(sx) > s.max_geo_points:  # a deterministic subset keeps the geometric term's cost bounded
+            sx = sx[np.random.default_rng(k).choice(len(sx), s.max_geo_points, replace=False)]
+        tn = _normals(tx, 2.5 * v)
+        rv = max(v, s.render_voxel_min)
+        gs = gt = None
+        sigma = 0.6 * rv
+        wants_photo = s.photometric and s.lambda_p > 0 and not (s.photo_levels == "all_but_last" and k == n - 1)
+        if wants_photo and k == 0 and s.superpoints_first and superpoints is not None:
+            gs, gt = _as_render_set(superpoints[0]), _as_render_set(superpoints[1])
+            sigma = float(np.sqrt(np.median(np.exp(superpoints[1].log_scales[:, 1:]))))
+        elif wants_photo:
+            rsx, rsc, _ = grid_subsample(src_xyz, src_rgb, rv)
+            rtx, rtc, _ = (tx, tc, None) if rv == v else grid_subsample(tgt_xyz, tgt_rgb, rv)
+            rtn = tn if rv == v else _normals(rtx, 2.5 * rv)
+            gs = point_gaussians(rsx, rsc, _normals(rsx, 2.5 * rv), rv)
+            gt = point_gaussians(rtx, rtc, rtn, rv)
+        levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), gs, gt, sigma))
+    return levels
+
+
+def _render(gs, T: np.ndarray, views: Views, device: str):
+    means, covs, cols, ops = gs
+    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
+    m = means @ R.T + t
+    c = R @ covs @ R.T
+    dev = torch.device(device)
+    with torch.no_grad():
+        out = rasterize(torch.from_numpy(np.ascontiguousarray(m)).to(dev), torch.from_numpy(np.ascontiguousarray(c)).to(dev),
+                        torch.from_numpy(cols).to(dev), torch.from_numpy(ops).to(dev),
+                        torch.from_numpy(views.viewmats.astype(np.float32)).to(dev),
+                        torch.from_numpy(views.Ks.astype(np.float32)).to(dev), views.width, views.height)
+    return out.rgb.cpu().numpy(), out.alpha.cpu().numpy(), out.depth.cpu().numpy()
+
+
+# ------------------------------------------------------------------------------------ the terms
+def geometric_terms(lv: Level, T: np.ndarray, s: FineConfig, gate: float | None = None, mutual: bool = True):
+    """Point-to-plane on (mutual) nearest neighbours within ``gate`` m: (loss, H (6,6), g (6,), n_pairs)."""
+    R, t = T[:3, :3], T[:3, 3]
+    x = lv.src_xyz @ R.T + t
+    gate = s.gate * lv.voxel if gate is None else gate
+    d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
+    ok = np.isfinite(d)
+    i = np.nonzero(ok)[0]
+    j = j[ok]
+    if len(i) < 10:
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
+    if mutual:
+        back = (lv.tgt_xyz[j] - t) @ R  # target points in the source frame
+        _, ib = lv.src_tree.query(back, k=1, workers=-1)
+        keep = ib == i
+        i, j = i[keep], j[keep]
+    if len(i) < 10:
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
+    xs, q, n = x[i], lv.tgt_xyz[j], lv.tgt_normals[j]
+    r = np.einsum("ki,ki->k", xs - q, n) / lv.voxel
+    a = np.abs(r)
+    w = np.where(a <= s.huber, 1.0, s.huber / np.maximum(a, 1e-12))  # Huber IRLS weights
+    rho = np.where(a <= s.huber, 0.5 * r * r, s.huber * (a - 0.5 * s.huber))
+    J = np.concatenate([np.cross(xs, n), n], 1) / lv.voxel  # d r / d xi, left perturbation
+    N = len(r)
+    H = (J * w[:, None]).T @ J / N
+    g = (J * (w * r)[:, None]).sum(0) / N
+    return float(rho.mean()), H, g, N
+
+
+def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig, want_images: bool):
+    """Eq. 10 with affine exposure correction: (loss, H, g, n_pixels, images or None)."""
+    I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+    I_t, A_t, D_t = tgt_render
+    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+    scale = lv.voxel if s.depth_units == "voxel" else 1.0
+    omega = np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask  # stopped gradient
+    V, Hh, Ww, C = I_s.shape
+    a = np.ones((V, C))
+    b = np.zeros((V, C))
+    if s.color_correction != "none":
+        for v in range(V):
+            wv = omega[v].ravel()
+            if wv.sum() < 10:
+                continue
+            for c in range(C):
+                x, y = I_s[v, :, :, c].ravel(), I_t[v, :, :, c].ravel()
+                if s.color_correction == "affine":
+                    A = np.stack([x, np.ones_like(x)], 1)
+                    sol = np.linalg.lstsq(A * np.sqrt(wv)[:, None], y * np.sqrt(wv), rcond=None)[0]
+                    a[v, c], b[v, c] = np.clip(sol[0], 0.5, 2.0), sol[1]
+                else:
+                    a[v, c] = np.clip((wv * x * y).sum() / max((wv * x * x).sum(), 1e-12), 0.5, 2.0)
+    Ic = I_s * a[:, None, None, :] + b[:, None, None, :]
+    r = (Ic - I_t) / s.sigma_photo  # (V, H, W, C)
+    n_pix = float(omega.sum())
+    images = None
+    if want_images:
+        images = {f"view{v}": (np.clip(Ic[v], 0, 1).astype(np.float32), np.clip(I_t[v], 0, 1).astype(np.float32))
+                  for v in range(V)}
+    if n_pix < 10:
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0, images
+    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
+    # direct-alignment Jacobian (module docstring)
+    gy, gx = np.gradient(I_s, axis=(1, 2))  # d I / d row, d I / d col
+    sel = omega > 1e-3
+    vv, yy, xx = np.nonzero(sel)
+    z = D_s[vv, yy, xx]
+    K = views.Ks[vv]
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    u, w_ = xx + 0.5, yy + 0.5
+    Xc = np.stack([(u - cx) / fx * z, (w_ - cy) / fy * z, z], 1)
+    Rv, tv = views.viewmats[vv, :3, :3], views.viewmats[vv, :3, 3]
+    xw = np.einsum("kji,kj->ki", Rv, Xc - tv)  # world point seen at the pixel
+    dudX = np.zeros((len(z), 2, 3))
+    dudX[:, 0, 0] = fx / z
+    dudX[:, 0, 2] = -fx * Xc[:, 0] / z**2
+    dudX[:, 1, 1] = fy / z
+    dudX[:, 1, 2] = -fy * Xc[:, 1] / z**2
+    M = dudX @ Rv  # (k, 2, 3) d u / d x_world
+    skew = np.zeros((len(z), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -xw[:, 2], xw[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = xw[:, 2], -xw[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -xw[:, 1], xw[:, 0]
+    dx = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], 2)  # d x / d xi = [-[x]_x, I]
+    G = M @ dx  # (k, 2, 6) d u / d xi
+    wpix = omega[vv, yy, xx]
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    for c in range(C):
+        grad = np.stack([gx[vv, yy, xx, c], gy[vv, yy, xx, c]], 1)  # (k, 2) in (u, v)
+        Jc = -a[vv, c][:, None] * np.einsum("kd,kdj->kj", grad, G) / s.sigma_photo
+        rc = r[vv, yy, xx, c]
+        H += (Jc * wpix[:, None]).T @ Jc
+        g += (Jc * (wpix * rc)[:, None]).sum(0)
+    return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix), images
+
+
+def photometric_gradient_autograd(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> np.ndarray:
+    """d L_photo / d xi at xi = 0 through the rasterizer's backward (masks, weights and the color
+    correction held fixed at their values at T). Used to check the direct-alignment Jacobian."""
+    I_s0, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+    I_t, A_t, D_t = tgt_render
+    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+    scale = lv.voxel if s.depth_units == "voxel" else 1.0
+    omega = torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    Xi = torch.zeros(4, 4, dtype=torch.float64)
+    w, v = xi[:3], xi[3:]
+    Wm = torch.stack([torch.stack([0 * w[0], -w[2], w[1]]), torch.stack([w[2], 0 * w[0], -w[0]]),
+                      torch.stack([-w[1], w[0], 0 * w[0]])])
+    Xi = torch.cat([torch.cat([Wm, v[:, None]], 1), torch.zeros(1, 4, dtype=torch.float64)], 0)
+    Tt = torch.linalg.matrix_exp(Xi) @ torch.from_numpy(T)
+    means, covs, cols, ops = (torch.from_numpy(a) for a in lv.gs_src)
+    R, t = Tt[:3, :3].float(), Tt[:3, 3].float()
+    out = rasterize(means @ R.T + t, R @ covs @ R.T, cols, ops, torch.from_numpy(views.viewmats.astype(np.float32)),
+                    torch.from_numpy(views.Ks.astype(np.float32)), views.width, views.height)
+    r = (out.rgb - torch.from_numpy(I_t)) / s.sigma_photo
+    C = r.shape[-1]
+    loss = (omega[..., None] * r * r).sum() / (2 * omega.sum() * C)
+    loss.backward()
+    return xi.grad.numpy().copy()
+
+
+# ------------------------------------------------------------------------------------- refine
+def _evaluate(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
+              T_eval: np.ndarray, want_images: bool = False) -> dict[str, Any]:
+    """L_total and its normal equations at ``T_eval`` on one level (eq. 11)."""
+    lg, Hg, gg, ng = geometric_terms(lv, T_eval, s, gate, mutual)
+    lp, Hp, gp, npix, imgs = (0.0, np.zeros((6, 6)), np.zeros(6), 0, None)
+    if views is not None:
+        lp, Hp, gp, npix, imgs = photometric_terms(lv, T_eval, views, tgt_render, s, want_images)
+    lam = s.lambda_p if npix > 0 else 0.0
+    return {"loss_geo": lg, "loss_photo": lp, "loss_total": lg + lam * lp, "H": Hg + lam * Hp,
+            "g": gg + lam * gp, "n_geo": ng, "n_pix": npix, "images": imgs}
+
+
+def _judge(evaluate, T_eval: np.ndarray) -> float:
+    e = evaluate(T_eval)
+    return e["loss_total"] if e["n_geo"] else float("inf")
+
+
+def refine(
+    src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray, T0: np.ndarray,
+    settings: FineConfig | None = None, *, superpoints: tuple[GaussianSet, GaussianSet] | None = None,
+    on_step: Callable[[dict[str, Any], dict | None], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> FineResult:
+    """Refine ``T0`` (src -> tgt) coarse to fine over ``settings.levels`` (module docstring)."""
+    s = settings or FineConfig()
+    levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints)
+    T = np.asarray(T0, dtype=np.float64).copy()
+    res = FineResult(T.copy())
+    it_global = 0
+    judges: list[Callable[[np.ndarray], float]] = []
+    for li, (lv, n_it) in enumerate(zip(levels, s.iterations, strict=True)):
+        views, tgt_render = None, None
+        last = li == len(levels) - 1
+        gate = max(s.gate * lv.voxel, s.first_gate) if li == 0 else s.gate * lv.voxel
+        mutual = s.mutual_levels == "all" or (s.mutual_levels == "last" and last)
+        if lv.gs_src is not None:
+            x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
+            ov = overlap_points(x, lv.tgt_xyz, s.gate * lv.voxel, lv.tgt_tree)
+            if len(ov) >= 50:
+                nrm = lv.tgt_normals[lv.tgt_tree.query(ov, k=1, workers=-1)[1]]
+                views = overlap_views(ov, nrm, n_views=s.n_views, sigma=lv.render_sigma, max_size=s.max_image)
+                tgt_render = _render(lv.gs_tgt, np.eye(4), views, s.device)
+
+        evaluate = functools.partial(_evaluate, lv, views, tgt_render, gate, mutual, s)
+        judges.append(functools.partial(_judge, evaluate))
+        cur = evaluate(T, s.record_renders)
+        best_T, best = T.copy(), cur
+        mu = 1e-3
+        for _ in range(n_it):
+            if should_stop is not None and should_stop():
+                res.reason = "stopped"
+                break
+            H, g = cur["H"], cur["g"]
+            if not np.any(H):
+                res.reason = "no geometric or photometric terms (clouds too far apart?)"
+                break
+            step = -np.linalg.solve(H + mu * (np.diag(np.diag(H)) + 1e-9 * np.eye(6)), g)
+            T_new = se3_exp(step) @ T
+            new = evaluate(T_new, s.record_renders)
+            accepted = new["loss_total"] <= cur["loss_total"] or new["n_geo"] > 1.2 * cur["n_geo"]
+            it_global += 1
+            if accepted:
+                T, cur = T_new, new
+                mu = max(mu / 3, 1e-7)
+                if cur["loss_total"] <= best["loss_total"]:
+                    best_T, best = T.copy(), cur
+            else:
+                mu = min(mu * 10, 1e6)
+            info = {"iteration": it_global, "level": li, "voxel": lv.voxel, "accepted": bool(accepted),
+                    "T": T.tolist(), "loss_photo": cur["loss_photo"], "loss_geo": cur["loss_geo"],
+                    "loss_total": cur["loss_total"], "n_geo": cur["n_geo"], "n_pix": cur["n_pix"],
+                    "step": float(np.linalg.norm(step))}
+            res.iterations.append(info)
+            if on_step is not None:
+                on_step(info, new["images"] if s.record_renders else None)
+            dT = float(rotation_angle(se3_exp(step)[:3, :3]) + np.linalg.norm(step[3:]))
+            if dT < s.tolerance:  # accepted or not: a step this small changes nothing
+                res.converged = True
+                break
+        T = best_T
+    # never return a pose worse than the start by the stage's own loss: the sum over levels of each
+    # level's objective (the photometric levels included: on a flat wall only they can tell)
+    if judges:
+        l0 = sum(j(np.asarray(T0, float)) for j in judges)
+        l1 = sum(j(T) for j in judges)
+        res.loss_start, res.loss_final = l0, l1
+        if not l1 <= l0:
+            res.reason = (res.reason + "; " if res.reason else "") + "refinement did not lower the loss: start kept"
+            T = np.asarray(T0, float).copy()
+    res.T = T
+    return res

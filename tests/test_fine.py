@@ -1,0 +1,116 @@
+"""The fine stage (eq. 10-17): SE(3) helpers, virtual cameras, the geometric + photometric terms,
+LM refinement from perturbed starts, and its place in the pipeline."""
+
+import numpy as np
+import pytest
+
+from gegs.config import RegistrationConfig
+from gegs.data.pairs import load_pair
+from gegs.geometry.se3 import hat, perturb, se3_exp, so3_exp
+from gegs.metrics import rre, rte
+from gegs.pipeline import Pipeline
+from gegs.registration import fine as F
+from gegs.render.cameras import look_at, overlap_points, overlap_views
+
+
+def test_se3_exp_matches_matrix_exponential():
+    from scipy.linalg import expm
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        xi = rng.normal(size=6) * 0.7
+        X = np.zeros((4, 4))
+        X[:3, :3], X[:3, 3] = hat(xi[:3]), xi[3:]
+        np.testing.assert_allclose(se3_exp(xi), expm(X), atol=1e-10)
+    np.testing.assert_allclose(se3_exp(np.r_[0, 0, 0, 1, 2, 3])[:3, 3], [1, 2, 3])
+    np.testing.assert_allclose(se3_exp(np.r_[0.3, 0, 0, 0, 0, 0])[:3, :3], so3_exp([0.3, 0, 0]))
+
+
+def test_look_at_puts_the_target_on_the_optical_axis():
+    eye, target = np.array([1.0, 2.0, -3.0]), np.array([0.2, 0.1, 0.5])
+    V = look_at(eye, target)
+    assert np.linalg.det(V[:3, :3]) == pytest.approx(1.0)
+    p = V[:3, :3] @ target + V[:3, 3]
+    assert p[2] > 0 and abs(p[0]) < 1e-9 and abs(p[1]) < 1e-9
+    np.testing.assert_allclose(V[:3, :3] @ eye + V[:3, 3], 0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def icl(shared_data):
+    return load_pair(shared_data / "pairs/icl_lr1_f0000_f0004_clean.npz")
+
+
+def test_views_see_the_overlap(icl):
+    x = icl.src.xyz.astype(float) @ icl.T_gt[:3, :3].T + icl.T_gt[:3, 3]
+    ov = overlap_points(x, icl.tgt.xyz.astype(float), 0.03)
+    v = overlap_views(ov, None, n_views=4, sigma=0.012, max_size=64)
+    assert v.viewmats.shape == (4, 4, 4) and v.width == v.height <= 64
+    for V, K in zip(v.viewmats, v.Ks):
+        cam = ov @ V[:3, :3].T + V[:3, 3]
+        assert np.mean(cam[:, 2] > 0) > 0.99
+        u = cam[:, :2] / cam[:, 2:] * K[0, 0] + K[0, 2]
+        inside = np.all((u >= 0) & (u < v.width), axis=1)
+        assert inside.mean() > 0.7  # most of the overlap is in the picture
+
+
+def test_direct_photometric_gradient_agrees_with_the_rasterizer_backward(icl):
+    s = RegistrationConfig().fine
+    s = type(s)(**{**s.__dict__, "levels": (0.02,), "iterations": (1,), "color_correction": "none",
+                   "photometric": True, "photo_levels": "all"})
+    lv = F.build_levels(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, s)[0]
+    T = perturb(icl.T_gt, np.random.default_rng(0), 1.0, 0.02)
+    x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
+    ov = overlap_points(x, lv.tgt_xyz, 0.06, lv.tgt_tree)
+    views = overlap_views(ov, None, n_views=2, sigma=lv.render_sigma, max_size=64)
+    tr = F._render(lv.gs_tgt, np.eye(4), views, "cpu")
+    _, _, g, npix, _ = F.photometric_terms(lv, T, views, tr, s, False)
+    ga = F.photometric_gradient_autograd(lv, T, views, tr, s)
+    assert npix > 500
+    cos = g @ ga / (np.linalg.norm(g) * np.linalg.norm(ga))
+    assert cos > 0.9, (g, ga)
+
+
+@pytest.mark.parametrize("angle,trans", [(2, 0.03), (5, 0.08), (10, 0.15)])
+def test_geometric_refinement_converges_on_icl_clean(icl, angle, trans):
+    T0 = perturb(icl.T_gt, np.random.default_rng(angle), angle, trans)
+    cfg = RegistrationConfig().fine
+    res = F.refine(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, T0, cfg)
+    assert rre(res.T, icl.T_gt) < 0.05 and rte(res.T, icl.T_gt) < 0.002, (rre(res.T, icl.T_gt), rte(res.T, icl.T_gt))
+    assert res.iterations and res.loss_final < res.loss_start
+
+
+def test_refinement_never_returns_a_worse_start(icl):
+    # start at the truth: whatever the steps do, the result is no worse by the loss, and stays close
+    res = F.refine(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, icl.T_gt, RegistrationConfig().fine)
+    assert rre(res.T, icl.T_gt) < 0.05 and rte(res.T, icl.T_gt) < 0.002
+
+
+def test_pipeline_runs_the_fine_stage_and_emits_refine_steps(icl):
+    seen = []
+    res = Pipeline(observers=[seen.append]).run(icl)
+    steps = [e for e in seen if e.type == "RefineStep"]
+    assert steps and [e.iteration for e in steps] == list(range(1, len(steps) + 1))
+    assert len(res.iterations) == len(steps)
+    assert res.metrics["rre_deg"] <= res.metrics["coarse"]["rre_deg"]
+    assert res.metrics["rre_deg"] < 0.1 and res.metrics["rte_m"] < 0.005
+    assert "fine" in res.timings
+    # --coarse none: the fine stage alone from a given start
+    cfg = RegistrationConfig(coarse="none")
+    T0 = perturb(icl.T_gt, np.random.default_rng(3), 4.0, 0.05)
+    r2 = Pipeline(cfg).run(icl, init=T0)
+    assert rre(r2.transform, icl.T_gt) < 0.05 and np.allclose(r2.coarse_transform, T0)
+
+
+def test_photometric_refinement_records_renders(icl):
+    cfg = RegistrationConfig()
+    cfg.fine.photometric = True
+    cfg.fine.levels, cfg.fine.iterations = (0.04, 0.02), (2, 1)
+    seen = []
+    Pipeline(cfg, observers=[seen.append]).run(icl)
+    steps = [e for e in seen if e.type == "RefineStep"]
+    with_img = [e for e in steps if e.renders]
+    assert with_img, "the photometric levels attach renders"
+    src_img, tgt_img = next(iter(with_img[0].renders.values()))
+    assert src_img.shape == tgt_img.shape and src_img.shape[-1] == 3
+    assert tgt_img.std() > 0.02  # a real picture, not a blank
+    assert any(e.loss_photo > 0 for e in steps)
