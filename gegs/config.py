@@ -111,6 +111,11 @@ class FineConfig:
     depth_units: str = _f("voxel", choices=("voxel", "metric"), doc="eq. 10 d_i in level voxels (default) or metres")
     color_correction: str = _f("affine", choices=("affine", "gain", "none"),
                                doc="per-view, per-channel exposure correction of the source render")
+    solver: str = _f("lm", choices=("lm", "adam"),
+                     doc="'lm': Levenberg-Marquardt on the 6 twist parameters; 'adam': gradient descent through "
+                         "the rasterizer's backward, as the paper's A.1 describes (slower; for comparison)")
+    adam_lr: float = _f(0.05, range=(1e-4, 10.0), doc="Adam learning rate, in level voxels per step")
+    adam_steps_per_iteration: int = _f(8, range=(1, 100), doc="Adam steps per LM-iteration budget of a level")
     levels: tuple = _f((0.08, 0.04, 0.02, 0.01), doc="voxel (m) of each coarse-to-fine level")
     iterations: tuple = _f((10, 8, 6, 4), doc="LM iterations per level")
     superpoints_first: bool = _f(True, doc="the first level renders the coarse stage's superpoint Gaussians")

@@ -114,3 +114,15 @@ def test_photometric_refinement_records_renders(icl):
     assert src_img.shape == tgt_img.shape and src_img.shape[-1] == 3
     assert tgt_img.std() > 0.02  # a real picture, not a blank
     assert any(e.loss_photo > 0 for e in steps)
+
+
+def test_adam_solver_also_converges_but_takes_more_steps(icl):
+    T0 = perturb(icl.T_gt, np.random.default_rng(7), 3.0, 0.04)
+    runs = {}
+    for solver in ("lm", "adam"):
+        cfg = RegistrationConfig.from_dict({"coarse": "none", "fine": {"solver": solver, "levels": [0.04, 0.02],
+                                                                       "iterations": [8, 6]}})
+        r = Pipeline(cfg).run(icl, init=T0)
+        runs[solver] = r
+        assert rre(r.transform, icl.T_gt) < 0.1 and rte(r.transform, icl.T_gt) < 0.003, solver
+    assert len(runs["adam"].iterations) > len(runs["lm"].iterations)

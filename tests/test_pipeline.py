@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from gegs import events as E
+from gegs.config import RegistrationConfig
 from gegs.data.pairs import load_pair
 from gegs.errors import ConfigError
 from gegs.pipeline import Pipeline, register
@@ -26,7 +27,10 @@ def pairs_dir(shared_data):
 @pytest.mark.parametrize("name", COLORED)
 def test_every_colored_shared_pair_registers_with_the_coarse_stage(pairs_dir, name):
     pair = load_pair(pairs_dir / f"{name}.npz")
-    res = register(pair)
+    cfg = RegistrationConfig()
+    cfg.fine.enabled = False  # the coarse stage alone
+    res = register(pair, cfg)
+    assert res.iterations == [] and np.allclose(res.transform, res.coarse_transform)
     m = res.metrics
     assert m["rre_deg"] < 15 and m["rte_m"] < 0.3, (name, m)
     assert res.success, res.reason
@@ -84,8 +88,6 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
 
 def test_coarse_none_uses_the_start_pose_and_learned_is_refused(pairs_dir):
     pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
-    from gegs.config import RegistrationConfig
-
     cfg = RegistrationConfig(coarse="none")
     res = Pipeline(cfg).run(pair, init=pair.T_gt)  # the fine stage alone, from the given start
     np.testing.assert_allclose(res.coarse_transform, pair.T_gt)

@@ -293,6 +293,69 @@ def _judge(evaluate, T_eval: np.ndarray) -> float:
     return e["loss_total"] if e["n_geo"] else float("inf")
 
 
+def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """se(3) hat of a (6,) twist (rotation first) as a 4x4 torch matrix (for ``matrix_exp``)."""
+    w, v = xi[:3], xi[3:]
+    z = torch.zeros((), dtype=xi.dtype)
+    W = torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+    return torch.cat([torch.cat([W, v[:, None]], 1), torch.zeros(1, 4, dtype=xi.dtype)], 0)
+
+
+def _adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
+                T: np.ndarray, steps: int, should_stop=None):
+    """The paper's reading (A.1): gradient descent (Adam) on the twist through the rasterizer's
+    backward for L_photo and through torch for L_geo; correspondences, masks, weights and the color
+    correction are refreshed every step and held fixed within it. Yields (T, info) per step."""
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    lr = s.adam_lr * lv.voxel
+    opt = torch.optim.Adam([xi], lr=lr)
+    T_base = torch.from_numpy(np.asarray(T, dtype=np.float64))
+    for _ in range(steps):
+        if should_stop is not None and should_stop():
+            return
+        with torch.no_grad():
+            T_cur = (torch.linalg.matrix_exp(_twist_matrix(xi)) @ T_base).numpy()
+        # fixed correspondences for this step
+        R, t = T_cur[:3, :3], T_cur[:3, 3]
+        x = lv.src_xyz @ R.T + t
+        d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
+        i = np.nonzero(np.isfinite(d))[0]
+        j = j[i]
+        if mutual and len(i):
+            _, ib = lv.src_tree.query((lv.tgt_xyz[j] - t) @ R, k=1, workers=-1)
+            i, j = i[ib == i], j[ib == i]
+        opt.zero_grad()
+        Tt = torch.linalg.matrix_exp(_twist_matrix(xi)) @ T_base
+        lg = torch.zeros((), dtype=torch.float64)
+        if len(i) >= 10:
+            p = torch.from_numpy(lv.src_xyz[i])
+            q = torch.from_numpy(lv.tgt_xyz[j])
+            n = torch.from_numpy(lv.tgt_normals[j])
+            r = ((p @ Tt[:3, :3].T + Tt[:3, 3] - q) * n).sum(1) / lv.voxel
+            lg = torch.nn.functional.huber_loss(r, torch.zeros_like(r), delta=s.huber, reduction="mean")
+        lp = torch.zeros((), dtype=torch.float64)
+        if views is not None:
+            I_s, A_s, D_s = _render(lv.gs_src, T_cur, views, s.device)
+            I_t, A_t, D_t = tgt_render
+            mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+            scale = lv.voxel if s.depth_units == "voxel" else 1.0
+            omega = torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+            if float(omega.sum()) > 10:
+                means, covs, cols, ops = (torch.from_numpy(a) for a in lv.gs_src)
+                Rf, tf = Tt[:3, :3].float(), Tt[:3, 3].float()
+                out = rasterize(means @ Rf.T + tf, Rf @ covs @ Rf.T, cols, ops,
+                                torch.from_numpy(views.viewmats.astype(np.float32)),
+                                torch.from_numpy(views.Ks.astype(np.float32)), views.width, views.height)
+                rr = (out.rgb - torch.from_numpy(I_t)) / s.sigma_photo
+                lp = ((omega[..., None] * rr * rr).sum() / (2 * omega.sum() * rr.shape[-1])).double()
+        loss = lg + s.lambda_p * lp
+        if not loss.requires_grad:
+            return
+        loss.backward()
+        opt.step()
+        yield T_cur, {"loss_geo": lg.item(), "loss_photo": lp.item(), "loss_total": loss.item(), "n_geo": int(len(i))}
+
+
 def refine(
     src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray, T0: np.ndarray,
     settings: FineConfig | None = None, *, superpoints: tuple[GaussianSet, GaussianSet] | None = None,
@@ -321,6 +384,20 @@ def refine(
 
         evaluate = functools.partial(_evaluate, lv, views, tgt_render, gate, mutual, s)
         judges.append(functools.partial(_judge, evaluate))
+        if s.solver == "adam":
+            best_T, best_l = T.copy(), evaluate(T)["loss_total"]
+            for T_step, info in _adam_level(lv, views, tgt_render, gate, mutual, s, T, n_it * s.adam_steps_per_iteration,
+                                            should_stop):
+                it_global += 1
+                if info["loss_total"] < best_l:
+                    best_T, best_l = T_step.copy(), info["loss_total"]
+                info.update(iteration=it_global, level=li, voxel=lv.voxel, accepted=True, T=T_step.tolist(),
+                            n_pix=0, step=0.0)
+                res.iterations.append(info)
+                if on_step is not None:
+                    on_step(info, None)
+            T = best_T
+            continue
         cur = evaluate(T, s.record_renders)
         best_T, best = T.copy(), cur
         mu = 1e-3
