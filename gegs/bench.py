@@ -63,7 +63,7 @@ def _runner(method: str, config: dict | None = None) -> Callable[[Pair], tuple[n
         cfg.gaussian_registration.enabled = False
     elif method in ("gegs_fine", "gegs_fine_geo"):
         cfg.fine.enabled = True
-        cfg.fine.photometric = method == "gegs_fine"
+        cfg.fine.photometric = "on" if method == "gegs_fine" else "off"
     elif method == "gegs_colored_icp":
         cfg.fine.enabled = False
         from gegs.baselines import colored_icp

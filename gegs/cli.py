@@ -153,7 +153,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.no_fine:
         cfg.fine.enabled = False
     if args.photo:
-        cfg.fine.photometric = True
+        cfg.fine.photometric = "on"
     try:
         import torch
 
@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="robust estimator, or 'none' to skip the coarse stage (needs --init)")
     s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")
     s.add_argument("--no-fine", action="store_true", help="coarse stage only")
-    s.add_argument("--photo", action="store_true", help="add the photometric term (eq. 10) to the fine stage")
+    s.add_argument("--photo", action="store_true", help="always use the photometric term (eq. 10) in the fine stage (default: when geometry is degenerate)")
     s.add_argument("--init", metavar="FILE", help="4x4 start pose (text); with --coarse none the fine stage starts there")
     s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
     s.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")

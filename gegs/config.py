@@ -130,8 +130,11 @@ class FineConfig:
     mutual_levels: str = _f("last", choices=("all", "last", "none"), doc="levels that keep mutual nearest neighbours only")
     photo_levels: str = _f("all_but_last", choices=("all", "all_but_last"), doc="levels with the photometric term")
     tolerance: float = _f(1e-5, range=(0.0, 1.0), doc="a level ends when a step is below this (rad + m)")
-    photometric: bool = _f(False, doc="use L_photo (eq. 10). Off by default for now: on the shared pairs it "
-                                      "does not yet beat the geometric term alone and costs ~3x the time")
+    photometric: str = _f("auto", choices=("auto", "on", "off"),
+                          doc="use L_photo (eq. 10): 'auto' turns it on when the geometric term is degenerate "
+                              "(flat walls, corridors: smallest/largest eigenvalue of its normalized Hessian below "
+                              "degenerate_ratio); on the real pairs here it costs ~3x and does not beat geometry alone")
+    degenerate_ratio: float = _f(1e-4, range=(0.0, 1.0), doc="'auto' threshold (measured: flat wall 4e-6, rooms >= 8e-4)")
     record_renders: bool = _f(True, doc="attach each view's source/target renders to RefineStep events")
     device: str = _f("cpu", doc="torch device for rendering (set from RegistrationConfig.device)")
 

@@ -225,7 +225,8 @@ class Pipeline:
         result.transform = fr.T
         result.iterations = fr.iterations
         result.details["fine"] = {"converged": fr.converged, "reason": fr.reason, "loss_start": fr.loss_start,
-                                  "loss_final": fr.loss_final, "n_iterations": len(fr.iterations)}
+                                  "loss_final": fr.loss_final, "n_iterations": len(fr.iterations),
+                                  "photometric": fr.photometric, "degeneracy": fr.degeneracy}
         timings["fine"] = time.perf_counter() - t0
 
     def _estimate(self, m, verify) -> Estimate:

@@ -56,7 +56,7 @@ def test_views_see_the_overlap(icl):
 def test_direct_photometric_gradient_agrees_with_the_rasterizer_backward(icl):
     s = RegistrationConfig().fine
     s = type(s)(**{**s.__dict__, "levels": (0.02,), "iterations": (1,), "color_correction": "none",
-                   "photometric": True, "photo_levels": "all"})
+                   "photometric": "on", "photo_levels": "all"})
     lv = F.build_levels(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, s)[0]
     T = perturb(icl.T_gt, np.random.default_rng(0), 1.0, 0.02)
     x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
@@ -103,7 +103,7 @@ def test_pipeline_runs_the_fine_stage_and_emits_refine_steps(icl):
 
 def test_photometric_refinement_records_renders(icl):
     cfg = RegistrationConfig()
-    cfg.fine.photometric = True
+    cfg.fine.photometric = "on"
     cfg.fine.levels, cfg.fine.iterations = (0.04, 0.02), (2, 1)
     seen = []
     Pipeline(cfg, observers=[seen.append]).run(icl)
@@ -126,3 +126,17 @@ def test_adam_solver_also_converges_but_takes_more_steps(icl):
         runs[solver] = r
         assert rre(r.transform, icl.T_gt) < 0.1 and rte(r.transform, icl.T_gt) < 0.003, solver
     assert len(runs["adam"].iterations) > len(runs["lm"].iterations)
+
+
+def test_flat_wall_needs_color_and_auto_turns_it_on():
+    from gegs.data.synthetic import flat_wall_pair
+
+    pair, T0 = flat_wall_pair(1, n_points=20_000)
+    errs = {}
+    for mode in ("off", "auto"):
+        cfg = RegistrationConfig.from_dict({"coarse": "none", "fine": {"photometric": mode}})
+        r = Pipeline(cfg).run(pair, init=T0)
+        errs[mode] = (rre(r.transform, pair.T_gt), rte(r.transform, pair.T_gt))
+        assert r.details["fine"]["photometric"] == (mode == "auto")
+    assert errs["off"][1] > 0.05  # geometry alone cannot see the slide along the wall
+    assert errs["auto"][0] < 0.3 and errs["auto"][1] < 0.005, errs  # color does

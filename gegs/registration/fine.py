@@ -82,6 +82,8 @@ class FineResult:
     reason: str = ""
     loss_start: float = float("nan")
     loss_final: float = float("nan")
+    photometric: bool = False  # whether L_photo was used
+    degeneracy: float | None = None  # the 'auto' test's eigenvalue ratio, when it ran
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -108,7 +110,7 @@ def _as_render_set(g: GaussianSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 
 
 def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
-                 superpoints: tuple[GaussianSet, GaussianSet] | None = None) -> list[Level]:
+                 superpoints: tuple[GaussianSet, GaussianSet] | None = None, photo: bool | None = None) -> list[Level]:
     """Per level: grid-subsampled points (the source capped at ``max_geo_points``), target normals,
     KD-trees and, when the photometric term will use them, the Gaussians to render."""
     levels = []
@@ -122,7 +124,9 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
         rv = max(v, s.render_voxel_min)
         gs = gt = None
         sigma = 0.6 * rv
-        wants_photo = s.photometric and s.lambda_p > 0 and not (s.photo_levels == "all_but_last" and k == n - 1)
+        if photo is None:
+            photo = s.photometric == "on"
+        wants_photo = photo and s.lambda_p > 0 and not (s.photo_levels == "all_but_last" and k == n - 1)
         if wants_photo and k == 0 and s.superpoints_first and superpoints is not None:
             gs, gt = _as_render_set(superpoints[0]), _as_render_set(superpoints[1])
             sigma = float(np.sqrt(np.median(np.exp(superpoints[1].log_scales[:, 1:]))))
@@ -293,6 +297,24 @@ def _judge(evaluate, T_eval: np.ndarray) -> float:
     return e["loss_total"] if e["n_geo"] else float("inf")
 
 
+def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineConfig, voxel: float = 0.04) -> float:
+    """How well geometry alone constrains the pose at T: the smallest over the largest eigenvalue of
+    the point-to-plane Hessian, rotation columns scaled by the overlap's radius (so the ratio has no
+    units). A plane leaves three directions free (ratio ~1e-6); rooms measure >= 8e-4 here."""
+    sx, _, _ = grid_subsample(src_xyz, None, voxel)
+    tx, _, _ = grid_subsample(tgt_xyz, None, voxel)
+    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), _normals(tx, 2.5 * voxel), cKDTree(sx),
+               cKDTree(tx), None, None, 0.0)
+    _, H, _, n = geometric_terms(lv, T, s, 3 * voxel, False)
+    if n < 10:
+        return 0.0
+    x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
+    r = float(np.linalg.norm(x - x.mean(0), axis=1).mean())
+    D = np.diag([r, r, r, 1.0, 1.0, 1.0])
+    e = np.linalg.eigvalsh(D @ H @ D)
+    return float(max(e[0], 0.0) / max(e[-1], 1e-30))
+
+
 def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
     """se(3) hat of a (6,) twist (rotation first) as a 4x4 torch matrix (for ``matrix_exp``)."""
     w, v = xi[:3], xi[3:]
@@ -364,9 +386,14 @@ def refine(
 ) -> FineResult:
     """Refine ``T0`` (src -> tgt) coarse to fine over ``settings.levels`` (module docstring)."""
     s = settings or FineConfig()
-    levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints)
     T = np.asarray(T0, dtype=np.float64).copy()
     res = FineResult(T.copy())
+    photo = s.photometric == "on"
+    if s.photometric == "auto":
+        res.degeneracy = degeneracy(src_xyz, tgt_xyz, T, s)
+        photo = res.degeneracy < s.degenerate_ratio
+    res.photometric = photo
+    levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints, photo=photo)
     it_global = 0
     judges: list[Callable[[np.ndarray], float]] = []
     for li, (lv, n_it) in enumerate(zip(levels, s.iterations, strict=True)):
