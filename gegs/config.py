@@ -135,7 +135,8 @@ class FineConfig:
                               "(flat walls, corridors: smallest/largest eigenvalue of its normalized Hessian below "
                               "degenerate_ratio); on the real pairs here it costs ~3x and does not beat geometry alone")
     degenerate_ratio: float = _f(1e-4, range=(0.0, 1.0), doc="'auto' threshold (measured: flat wall 4e-6, rooms >= 8e-4)")
-    record_renders: bool = _f(True, doc="attach each view's source/target renders to RefineStep events")
+    record_renders: bool = _f(False, doc="attach source/target renders of fixed views to every RefineStep event")
+    record_size: int = _f(64, range=(16, 512), doc="side (px) of those renders")
     device: str = _f("cpu", doc="torch device for rendering (set from RegistrationConfig.device)")
 
 

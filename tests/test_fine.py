@@ -101,19 +101,30 @@ def test_pipeline_runs_the_fine_stage_and_emits_refine_steps(icl):
     assert rre(r2.transform, icl.T_gt) < 0.05 and np.allclose(r2.coarse_transform, T0)
 
 
-def test_photometric_refinement_records_renders(icl):
-    cfg = RegistrationConfig()
+def test_refine_steps_carry_renders_on_request(icl):
+    cfg = RegistrationConfig(coarse="none")
     cfg.fine.photometric = "on"
-    cfg.fine.levels, cfg.fine.iterations = (0.04, 0.02), (2, 1)
+    cfg.fine.levels, cfg.fine.iterations = (0.04, 0.02), (3, 2)
+    cfg.fine.record_renders, cfg.fine.record_size = True, 48
     seen = []
-    Pipeline(cfg, observers=[seen.append]).run(icl)
+    T0 = perturb(icl.T_gt, np.random.default_rng(11), 3.0, 0.04)
+    Pipeline(cfg, observers=[seen.append]).run(icl, init=T0)
     steps = [e for e in seen if e.type == "RefineStep"]
-    with_img = [e for e in steps if e.renders]
-    assert with_img, "the photometric levels attach renders"
-    src_img, tgt_img = next(iter(with_img[0].renders.values()))
-    assert src_img.shape == tgt_img.shape and src_img.shape[-1] == 3
-    assert tgt_img.std() > 0.02  # a real picture, not a blank
+    assert steps and all(e.renders for e in steps)  # every iteration, fixed views
+    first, last = steps[0].renders, steps[-1].renders
+    assert first.keys() == last.keys()
+    src0, tgt0 = next(iter(first.values()))
+    src1, tgt1 = next(iter(last.values()))
+    assert src0.shape == tgt0.shape == (48, 48, 3)
+    assert tgt0.std() > 0.02  # a real picture, not a blank
+    np.testing.assert_array_equal(tgt0, tgt1)  # the target does not move
+    assert np.abs(src0 - src1).mean() > 1e-4  # the source does
     assert any(e.loss_photo > 0 for e in steps)
+    # without the request, no renders travel with the events
+    cfg.fine.record_renders = False
+    seen.clear()
+    Pipeline(cfg, observers=[seen.append]).run(icl, init=T0)
+    assert all(e.renders is None for e in seen if e.type == "RefineStep")
 
 
 def test_adam_solver_also_converges_but_takes_more_steps(icl):

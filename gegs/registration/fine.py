@@ -253,30 +253,42 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
     return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix), images
 
 
-def photometric_gradient_autograd(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> np.ndarray:
-    """d L_photo / d xi at xi = 0 through the rasterizer's backward (masks, weights and the color
-    correction held fixed at their values at T). Used to check the direct-alignment Jacobian."""
-    I_s0, A_s, D_s = _render(lv.gs_src, T, views, s.device)
-    I_t, A_t, D_t = tgt_render
+def _photo_weights(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> torch.Tensor:
+    """Eq. 10's per-pixel weights on the overlap mask at pose T, as a constant (stopped gradient)."""
+    _, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+    _, A_t, D_t = tgt_render
     mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
     scale = lv.voxel if s.depth_units == "voxel" else 1.0
-    omega = torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
-    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
-    Xi = torch.zeros(4, 4, dtype=torch.float64)
-    w, v = xi[:3], xi[3:]
-    Wm = torch.stack([torch.stack([0 * w[0], -w[2], w[1]]), torch.stack([w[2], 0 * w[0], -w[0]]),
-                      torch.stack([-w[1], w[0], 0 * w[0]])])
-    Xi = torch.cat([torch.cat([Wm, v[:, None]], 1), torch.zeros(1, 4, dtype=torch.float64)], 0)
-    Tt = torch.linalg.matrix_exp(Xi) @ torch.from_numpy(T)
+    return torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+
+
+def _photo_loss_torch(lv: Level, Tt: torch.Tensor, views: Views, I_t: np.ndarray, omega: torch.Tensor,
+                      s: FineConfig) -> torch.Tensor:
+    """L_photo of the source moved by the (differentiable) pose Tt, through the rasterizer's backward."""
     means, covs, cols, ops = (torch.from_numpy(a) for a in lv.gs_src)
     R, t = Tt[:3, :3].float(), Tt[:3, 3].float()
     out = rasterize(means @ R.T + t, R @ covs @ R.T, cols, ops, torch.from_numpy(views.viewmats.astype(np.float32)),
                     torch.from_numpy(views.Ks.astype(np.float32)), views.width, views.height)
     r = (out.rgb - torch.from_numpy(I_t)) / s.sigma_photo
-    C = r.shape[-1]
-    loss = (omega[..., None] * r * r).sum() / (2 * omega.sum() * C)
-    loss.backward()
+    return ((omega[..., None] * r * r).sum() / (2 * omega.sum() * r.shape[-1])).double()
+
+
+def photometric_gradient_autograd(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> np.ndarray:
+    """d L_photo / d xi at xi = 0 through the rasterizer's backward (masks, weights and the color
+    correction held fixed at their values at T). Used to check the direct-alignment Jacobian."""
+    omega = _photo_weights(lv, T, views, tgt_render, s)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    Tt = torch.linalg.matrix_exp(_twist_matrix(xi)) @ torch.from_numpy(T)
+    _photo_loss_torch(lv, Tt, views, tgt_render[0], omega, s).backward()
     return xi.grad.numpy().copy()
+
+
+def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """se(3) hat of a (6,) twist (rotation first) as a 4x4 torch matrix (for ``matrix_exp``)."""
+    w, v = xi[:3], xi[3:]
+    z = torch.zeros((), dtype=xi.dtype)
+    W = torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+    return torch.cat([torch.cat([W, v[:, None]], 1), torch.zeros(1, 4, dtype=xi.dtype)], 0)
 
 
 # ------------------------------------------------------------------------------------- refine
@@ -315,14 +327,6 @@ def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineC
     return float(max(e[0], 0.0) / max(e[-1], 1e-30))
 
 
-def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
-    """se(3) hat of a (6,) twist (rotation first) as a 4x4 torch matrix (for ``matrix_exp``)."""
-    w, v = xi[:3], xi[3:]
-    z = torch.zeros((), dtype=xi.dtype)
-    W = torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
-    return torch.cat([torch.cat([W, v[:, None]], 1), torch.zeros(1, 4, dtype=xi.dtype)], 0)
-
-
 def _adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
                 T: np.ndarray, steps: int, should_stop=None):
     """The paper's reading (A.1): gradient descent (Adam) on the twist through the rasterizer's
@@ -357,25 +361,43 @@ def _adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual:
             lg = torch.nn.functional.huber_loss(r, torch.zeros_like(r), delta=s.huber, reduction="mean")
         lp = torch.zeros((), dtype=torch.float64)
         if views is not None:
-            I_s, A_s, D_s = _render(lv.gs_src, T_cur, views, s.device)
-            I_t, A_t, D_t = tgt_render
-            mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
-            scale = lv.voxel if s.depth_units == "voxel" else 1.0
-            omega = torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+            omega = _photo_weights(lv, T_cur, views, tgt_render, s)
             if float(omega.sum()) > 10:
-                means, covs, cols, ops = (torch.from_numpy(a) for a in lv.gs_src)
-                Rf, tf = Tt[:3, :3].float(), Tt[:3, 3].float()
-                out = rasterize(means @ Rf.T + tf, Rf @ covs @ Rf.T, cols, ops,
-                                torch.from_numpy(views.viewmats.astype(np.float32)),
-                                torch.from_numpy(views.Ks.astype(np.float32)), views.width, views.height)
-                rr = (out.rgb - torch.from_numpy(I_t)) / s.sigma_photo
-                lp = ((omega[..., None] * rr * rr).sum() / (2 * omega.sum() * rr.shape[-1])).double()
+                lp = _photo_loss_torch(lv, Tt, views, tgt_render[0], omega, s)
         loss = lg + s.lambda_p * lp
         if not loss.requires_grad:
             return
         loss.backward()
         opt.step()
         yield T_cur, {"loss_geo": lg.item(), "loss_photo": lp.item(), "loss_total": loss.item(), "n_geo": int(len(i))}
+
+
+class Recorder:
+    """Renders of every iteration for the viewers: the source (moved by the iteration's pose, colors
+    as rendered) and the target, from fixed views chosen once at the start pose, so a viewer can step
+    through iterations with the cameras held still. Built only when renders are requested."""
+
+    def __init__(self, src_xyz, src_rgb, tgt_xyz, tgt_rgb, T0: np.ndarray, s: FineConfig) -> None:
+        v = max(s.render_voxel_min, s.levels[-1])
+        sx, sc, _ = grid_subsample(src_xyz, src_rgb, v)
+        tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
+        tn = _normals(tx, 2.5 * v)
+        self.gs_src = point_gaussians(sx, sc, _normals(sx, 2.5 * v), v)
+        self.gs_tgt = point_gaussians(tx, tc, tn, v)
+        x = sx.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]
+        tree = cKDTree(tx)
+        ov = overlap_points(x, tx.astype(np.float64), 3 * v, tree)
+        if len(ov) < 50:
+            ov = tx.astype(np.float64)
+        self.views = overlap_views(ov, tn[tree.query(ov, k=1, workers=-1)[1]], n_views=min(s.n_views, 4),
+                                   sigma=0.6 * v, max_size=s.record_size, min_size=s.record_size)
+        self.device = s.device
+        self.tgt = _render(self.gs_tgt, np.eye(4), self.views, s.device)[0]
+
+    def __call__(self, T: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        I_s = _render(self.gs_src, T, self.views, self.device)[0]
+        return {f"view{k}": (np.clip(I_s[k], 0, 1).astype(np.float32), np.clip(self.tgt[k], 0, 1).astype(np.float32))
+                for k in range(len(I_s))}
 
 
 def refine(
@@ -394,6 +416,7 @@ def refine(
         photo = res.degeneracy < s.degenerate_ratio
     res.photometric = photo
     levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints, photo=photo)
+    recorder = Recorder(src_xyz, src_rgb, tgt_xyz, tgt_rgb, T, s) if s.record_renders and on_step else None
     it_global = 0
     judges: list[Callable[[np.ndarray], float]] = []
     for li, (lv, n_it) in enumerate(zip(levels, s.iterations, strict=True)):
@@ -422,10 +445,10 @@ def refine(
                             n_pix=0, step=0.0)
                 res.iterations.append(info)
                 if on_step is not None:
-                    on_step(info, None)
+                    on_step(info, recorder(T_step) if recorder is not None else None)
             T = best_T
             continue
-        cur = evaluate(T, s.record_renders)
+        cur = evaluate(T)
         best_T, best = T.copy(), cur
         mu = 1e-3
         for _ in range(n_it):
@@ -438,7 +461,7 @@ def refine(
                 break
             step = -np.linalg.solve(H + mu * (np.diag(np.diag(H)) + 1e-9 * np.eye(6)), g)
             T_new = se3_exp(step) @ T
-            new = evaluate(T_new, s.record_renders)
+            new = evaluate(T_new)
             accepted = new["loss_total"] <= cur["loss_total"] or new["n_geo"] > 1.2 * cur["n_geo"]
             it_global += 1
             if accepted:
@@ -454,7 +477,7 @@ def refine(
                     "step": float(np.linalg.norm(step))}
             res.iterations.append(info)
             if on_step is not None:
-                on_step(info, new["images"] if s.record_renders else None)
+                on_step(info, recorder(T) if recorder is not None else None)
             dT = float(rotation_angle(se3_exp(step)[:3, :3]) + np.linalg.norm(step[3:]))
             if dT < s.tolerance:  # accepted or not: a step this small changes nothing
                 res.converged = True
