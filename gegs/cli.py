@@ -154,6 +154,8 @@ def cmd_register(args: argparse.Namespace) -> int:
         cfg.fine.enabled = False
     if args.photo:
         cfg.fine.photometric = "on"
+    if args.rrd:
+        cfg.fine.record_renders = True
     try:
         import torch
 
@@ -172,7 +174,17 @@ def cmd_register(args: argparse.Namespace) -> int:
     obs = _progress_observer(not args.quiet and sys.stderr.isatty())
     if obs is not None:
         pipe.emit.add(obs)
-    res = pipe.run(pair, init=init)
+    recorder = None
+    if args.rrd:
+        from gegs.recording import RerunRecorder
+
+        recorder = RerunRecorder(args.rrd, recording_id=f"{pair.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        pipe.emit.add(recorder)
+    try:
+        res = pipe.run(pair, init=init)
+    finally:
+        if recorder is not None:
+            recorder.close()
 
     out = res.to_json()
     out["pair"] = pair.name
@@ -256,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
     s.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--rrd", metavar="OUT", help="write a rerun recording of the run")
     s.set_defaults(func=cmd_register)
 
     s = sub.add_parser("bench", help="GeGS vs Open3D baselines on the same pairs (RR, RRE, RTE, time)")

@@ -1,0 +1,227 @@
+"""A rerun (rerun-sdk 0.41) observer: one ``.rrd`` recording per registration run.
+
+Layout (the world frame is the target's frame):
+
+- ``world/tgt``                  Points3D of the target cloud (colors), logged once.
+- ``world/src``                  Points3D of the source cloud in the *source* frame, logged once, under a
+                                 ``Transform3D`` on ``world/src`` that is re-logged for every pose (CoarsePose,
+                                 RefineStep); the clouds are never re-sent.
+- ``world/{src,tgt}/gaussians``  superpoint Gaussians as Ellipsoids3D; half sizes are **1-sigma**
+                                 (``sqrt`` of the covariance eigenvalues, times ``sigma``), rotations from the
+                                 eigenvectors as xyzw quaternions. The src ones move with the src transform.
+- ``world/correspondences/{superpoint,point}``  LineStrips3D, green/red by ``inlier_mask`` when present,
+                                 else a red->green ramp of the score. A line spans both frames, so its src end
+                                 is mapped into the target frame with the latest *coarse* pose (identity before
+                                 one is known); every CoarsePose re-logs the stored lines with the new pose.
+                                 Lines are not moved by the fine steps (their change is tiny).
+- ``loss/{total,photo,geo}``     Scalars, one per RefineStep (non-finite values are skipped).
+- ``renders/{view}/{src,tgt}``   Images of each RefineStep (``cfg.fine.record_renders = True``).
+- ``log``                        TextLog: the pair, each coarse pose, Finished (success, reason), Failed.
+
+Timeline ``iteration``: everything before the fine stage at 0, RefineStep ``k`` at ``k`` (1-based).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gegs.events import (
+    CoarsePose,
+    Correspondences,
+    Event,
+    Failed,
+    Finished,
+    PairLoaded,
+    RefineStep,
+    SuperpointGaussians,
+)
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+TIMELINE = "iteration"
+_GREEN = np.array([40, 200, 60], np.uint8)
+_RED = np.array([220, 40, 40], np.uint8)
+
+
+def downsample_idx(n: int, max_points: int, seed: int = 0) -> np.ndarray | None:
+    """Sorted indices of a deterministic random subset of ``max_points`` out of ``n`` (None: keep all)."""
+    if max_points <= 0 or n <= max_points:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
+
+
+def gaussian_ellipsoids(covariances: np.ndarray, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(K,3,3) covariances -> (half_sizes (K,3) = sigma * sqrt(eigenvalues), quaternions (K,4) xyzw)."""
+    from scipy.spatial.transform import Rotation
+
+    C = np.asarray(covariances, np.float64).reshape(-1, 3, 3)
+    C = 0.5 * (C + np.swapaxes(C, 1, 2))
+    w, V = np.linalg.eigh(C)
+    V = V.copy()
+    V[np.linalg.det(V) < 0, :, 2] *= -1  # proper rotations
+    half = sigma * np.sqrt(np.clip(w, 0.0, None))
+    quat = Rotation.from_matrix(V).as_quat()  # scipy: x, y, z, w (rerun's order)
+    return half.astype(np.float32), quat.astype(np.float32)
+
+
+def _u8(rgb: np.ndarray) -> np.ndarray:
+    a = np.asarray(rgb)
+    if a.dtype == np.uint8:
+        return a
+    return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _line_colors(scores: np.ndarray, inlier_mask: np.ndarray | None) -> np.ndarray:
+    if inlier_mask is not None:
+        return np.where(np.asarray(inlier_mask, bool)[:, None], _GREEN, _RED).astype(np.uint8)
+    s = np.asarray(scores, np.float64)
+    if s.size == 0:
+        return np.zeros((0, 3), np.uint8)
+    lo, hi = np.nanmin(s), np.nanmax(s)
+    u = np.zeros_like(s) if not np.isfinite(hi - lo) or hi <= lo else (s - lo) / (hi - lo)
+    u = np.nan_to_num(u)[:, None]
+    return ((1 - u) * _RED + u * _GREEN).astype(np.uint8)
+
+
+def default_blueprint(views: list[str] | tuple[str, ...] = ()) -> rrb.Blueprint:
+    """3D view of ``world`` + time series of ``loss`` on top; a grid of the render images below."""
+    top = rrb.Horizontal(rrb.Spatial3DView(origin="world", name="world (target frame)"),
+                         rrb.TimeSeriesView(origin="loss", name="loss"), column_shares=[2, 1])
+    if not views:
+        return rrb.Blueprint(rrb.Vertical(top, rrb.Spatial2DView(origin="renders", name="renders"),
+                                          row_shares=[3, 1]), collapse_panels=False)
+    cells = [rrb.Spatial2DView(origin=f"renders/{v}/{side}", name=f"{v} {side}")
+             for v in views for side in ("src", "tgt")]
+    return rrb.Blueprint(rrb.Vertical(top, rrb.Grid(*cells, grid_columns=min(2 * len(views), 4)),
+                                      row_shares=[3, 2]), collapse_panels=False)
+
+
+class RerunRecorder:
+    """Pipeline observer writing one rerun recording to ``path`` (an ``.rrd`` file).
+
+    ``close()`` flushes and disconnects (idempotent); it runs by itself on Finished/Failed. Events after
+    close are ignored. Usable as a context manager.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, app_id: str = "gegs", recording_id: str | None = None,
+                 max_points: int = 200_000, sigma: float = 1.0) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.max_points = int(max_points)
+        self.sigma = float(sigma)
+        self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        self.rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=default_blueprint())
+        self._closed = False
+        self._T_coarse = np.eye(4)
+        self._corr: dict[str, Correspondences] = {}
+        self._views: tuple[str, ...] = ()
+        self.n_refine = 0
+
+    # ------------------------------------------------------------------------------------------
+    def __call__(self, event: Event) -> None:
+        if self._closed:
+            return
+        handler = getattr(self, f"_on_{type(event).__name__}", None)
+        if handler is not None:
+            handler(event)
+        if isinstance(event, (Finished, Failed)):
+            self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.rec.flush()
+        self.rec.disconnect()
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------------
+    def _t(self, k: int) -> None:
+        self.rec.set_time(TIMELINE, sequence=int(k))
+
+    def _pose(self, T: np.ndarray) -> None:
+        T = np.asarray(T, np.float64)
+        self.rec.log("world/src", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+
+    def _cloud(self, entity: str, xyz: np.ndarray, rgb: np.ndarray, seed: int) -> None:
+        idx = downsample_idx(len(xyz), self.max_points, seed)
+        if idx is not None:
+            xyz, rgb = xyz[idx], rgb[idx]
+        self.rec.log(entity, rr.Points3D(np.asarray(xyz, np.float32), colors=_u8(rgb), radii=rr.Radius.ui_points(1.5)))
+
+    def _on_PairLoaded(self, ev: PairLoaded) -> None:
+        self._t(0)
+        self._cloud("world/tgt", ev.tgt_xyz, ev.tgt_rgb, seed=1)
+        self._cloud("world/src", ev.src_xyz, ev.src_rgb, seed=0)
+        self._pose(np.eye(4))
+        self.rec.log("log", rr.TextLog(f"pair {ev.name}: {len(ev.src_xyz)} src / {len(ev.tgt_xyz)} tgt points",
+                                       level=rr.TextLogLevel.INFO))
+
+    def _on_SuperpointGaussians(self, ev: SuperpointGaussians) -> None:
+        self._t(0)
+        half, quat = gaussian_ellipsoids(ev.covariances, self.sigma)
+        self.rec.log(f"world/{ev.side}/gaussians",
+                     rr.Ellipsoids3D(centers=np.asarray(ev.means, np.float32), half_sizes=half, quaternions=quat,
+                                     colors=_u8(ev.rgb), fill_mode=rr.components.FillMode.Solid))
+
+    def _log_corr(self, ev: Correspondences) -> None:
+        R, t = self._T_coarse[:3, :3], self._T_coarse[:3, 3]
+        a = np.asarray(ev.src_xyz, np.float64) @ R.T + t
+        b = np.asarray(ev.tgt_xyz, np.float64)
+        strips = np.stack([a, b], axis=1).astype(np.float32)  # (K, 2, 3)
+        self.rec.log(f"world/correspondences/{ev.kind}",
+                     rr.LineStrips3D(strips, colors=_line_colors(ev.scores, ev.inlier_mask),
+                                     radii=rr.Radius.ui_points(1.0)))
+
+    def _on_Correspondences(self, ev: Correspondences) -> None:
+        self._t(0)
+        self._corr[ev.kind] = ev
+        self._log_corr(ev)
+
+    def _on_CoarsePose(self, ev: CoarsePose) -> None:
+        self._t(0)
+        self._T_coarse = np.asarray(ev.T, np.float64)
+        self._pose(ev.T)
+        for c in self._corr.values():
+            self._log_corr(c)
+        self.rec.log("log", rr.TextLog(f"coarse pose ({ev.method}): {ev.n_inliers} inliers, "
+                                       f"ratio {ev.inlier_ratio:.3f}", level=rr.TextLogLevel.INFO))
+
+    def _on_RefineStep(self, ev: RefineStep) -> None:
+        self.n_refine += 1
+        self._t(ev.iteration)
+        self._pose(ev.T)
+        for name, v in (("total", ev.loss_total), ("photo", ev.loss_photo), ("geo", ev.loss_geo)):
+            if v is not None and np.isfinite(v):
+                self.rec.log(f"loss/{name}", rr.Scalars(float(v)))
+        if ev.renders:
+            views = tuple(sorted(ev.renders))
+            if views != self._views:
+                self._views = views
+                self.rec.send_blueprint(default_blueprint(views), make_active=True, make_default=True)
+            for view, (src_img, tgt_img) in ev.renders.items():
+                self.rec.log(f"renders/{view}/src", rr.Image(_u8(src_img)))
+                self.rec.log(f"renders/{view}/tgt", rr.Image(_u8(tgt_img)))
+
+    def _on_Finished(self, ev: Finished) -> None:
+        res = ev.result
+        ok = bool(getattr(res, "success", False))
+        self.rec.log("log", rr.TextLog(f"finished: success={ok}: {getattr(res, 'reason', '')}",
+                                       level=rr.TextLogLevel.INFO if ok else rr.TextLogLevel.WARN))
+        T = getattr(res, "transform", None)
+        if T is not None:
+            self._pose(T)
+
+    def _on_Failed(self, ev: Failed) -> None:
+        self.rec.log("log", rr.TextLog(f"failed ({ev.kind}): {ev.error}", level=rr.TextLogLevel.ERROR))
