@@ -63,7 +63,7 @@ def test_direct_photometric_gradient_agrees_with_the_rasterizer_backward(icl):
     ov = overlap_points(x, lv.tgt_xyz, 0.06, lv.tgt_tree)
     views = overlap_views(ov, None, n_views=2, sigma=lv.render_sigma, max_size=64)
     tr = F._render(lv.gs_tgt, np.eye(4), views, "cpu")
-    _, _, g, npix, _ = F.photometric_terms(lv, T, views, tr, s, False)
+    _, _, g, npix = F.photometric_terms(lv, T, views, tr, s)
     ga = F.photometric_gradient_autograd(lv, T, views, tr, s)
     assert npix > 500
     cos = g @ ga / (np.linalg.norm(g) * np.linalg.norm(ga))

@@ -185,8 +185,8 @@ def geometric_terms(lv: Level, T: np.ndarray, s: FineConfig, gate: float | None 
     return float(rho.mean()), H, g, N
 
 
-def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig, want_images: bool):
-    """Eq. 10 with affine exposure correction: (loss, H, g, n_pixels, images or None)."""
+def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig):
+    """Eq. 10 with affine exposure correction: (loss, H (6,6), g (6,), n_pixels)."""
     I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device)
     I_t, A_t, D_t = tgt_render
     mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
@@ -211,12 +211,8 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
     Ic = I_s * a[:, None, None, :] + b[:, None, None, :]
     r = (Ic - I_t) / s.sigma_photo  # (V, H, W, C)
     n_pix = float(omega.sum())
-    images = None
-    if want_images:
-        images = {f"view{v}": (np.clip(Ic[v], 0, 1).astype(np.float32), np.clip(I_t[v], 0, 1).astype(np.float32))
-                  for v in range(V)}
     if n_pix < 10:
-        return 0.0, np.zeros((6, 6)), np.zeros(6), 0, images
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
     loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
     # direct-alignment Jacobian (module docstring)
     gy, gx = np.gradient(I_s, axis=(1, 2))  # d I / d row, d I / d col
@@ -250,7 +246,7 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
         rc = r[vv, yy, xx, c]
         H += (Jc * wpix[:, None]).T @ Jc
         g += (Jc * (wpix * rc)[:, None]).sum(0)
-    return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix), images
+    return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
 
 
 def _photo_weights(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> torch.Tensor:
@@ -293,15 +289,15 @@ def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------------- refine
 def _evaluate(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
-              T_eval: np.ndarray, want_images: bool = False) -> dict[str, Any]:
+              T_eval: np.ndarray) -> dict[str, Any]:
     """L_total and its normal equations at ``T_eval`` on one level (eq. 11)."""
     lg, Hg, gg, ng = geometric_terms(lv, T_eval, s, gate, mutual)
-    lp, Hp, gp, npix, imgs = (0.0, np.zeros((6, 6)), np.zeros(6), 0, None)
+    lp, Hp, gp, npix = (0.0, np.zeros((6, 6)), np.zeros(6), 0)
     if views is not None:
-        lp, Hp, gp, npix, imgs = photometric_terms(lv, T_eval, views, tgt_render, s, want_images)
+        lp, Hp, gp, npix = photometric_terms(lv, T_eval, views, tgt_render, s)
     lam = s.lambda_p if npix > 0 else 0.0
     return {"loss_geo": lg, "loss_photo": lp, "loss_total": lg + lam * lp, "H": Hg + lam * Hp,
-            "g": gg + lam * gp, "n_geo": ng, "n_pix": npix, "images": imgs}
+            "g": gg + lam * gp, "n_geo": ng, "n_pix": npix}
 
 
 def _judge(evaluate, T_eval: np.ndarray) -> float:
