@@ -156,12 +156,6 @@ def cmd_register(args: argparse.Namespace) -> int:
         cfg.fine.photometric = "on"
     if args.rrd:
         cfg.fine.record_renders = True
-    try:
-        import torch
-
-        torch.device(args.device)
-    except (RuntimeError, ValueError) as e:
-        raise GegsError(f"--device {args.device!r}: not a torch device ({e})") from None
     init = read_transform(args.init) if args.init else None
     if args.coarse == "none" and init is None:
         raise GegsError("--coarse none runs only the fine stage and needs a start pose: add --init FILE")

@@ -72,6 +72,21 @@ class RegistrationResult:
         return d
 
 
+def check_device(device: str) -> None:
+    """A clear error for a device this machine does not have (instead of a failure mid-run)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        raise ConfigError(f"config device: {device!r} is not a torch device ({e})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"config device: {device!r} requested but this machine has no CUDA device "
+                          f"(torch {torch.__version__}); use --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"config device: {device!r}: only cpu and cuda are supported")
+
+
 def make_matcher(cfg: RegistrationConfig):
     if cfg.matcher == "fpfh":
         return FPFHMatcher(cfg.fpfh)
@@ -86,6 +101,7 @@ class Pipeline:
 
     def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
         self.config = (config or RegistrationConfig()).validate()
+        check_device(self.config.device)
         self.emit = Dispatcher(observers)
         self.matcher = make_matcher(self.config)
 

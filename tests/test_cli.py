@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from gegs.geometry.se3 import make_T
 from gegs.io import write_cloud
@@ -100,3 +101,14 @@ def test_synth_writes_a_loadable_pair(tmp_path):
     assert pair.T_gt is not None and len(pair.src) > 1000
     assert abs(min(pair.meta["overlap_src"], pair.meta["overlap_tgt"]) - 0.4) <= 0.05
     assert_one_line_error(run("synth", "--overlap", "0.99", "--out", tmp_path / "x.npz"), "overlap")
+
+
+def test_register_refuses_a_missing_gpu_clearly(shared_data):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    p = run("register", shared_data / "pairs/icl_lr1_f0000_f0004_clean.npz", "--device", "cuda")
+    assert_one_line_error(p, "cuda", "no CUDA device")
+    assert_one_line_error(run("register", shared_data / "pairs/icl_lr1_f0000_f0004_clean.npz", "--device", "banana"),
+                          "banana")
