@@ -167,48 +167,25 @@ class Pipeline:
         # 2. superpoint matching, then point matching inside matched patches
         m, ds, dt = self.matcher(src, tgt)
         t = lap("matching", t)
-        gt = pair.T_gt
-        sp_inl = pt_inl = None
-        if gt is not None:  # for the viewers only; nothing below reads it
-            sp_inl = _residual(gt, src.superpoints[m.sp_src], tgt.superpoints[m.sp_tgt]) < cfg.superpoints.voxel
-            pt_inl = _residual(gt, m.src_xyz, m.tgt_xyz) < metrics.IR_THRESHOLD
-        self.emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
-                                  scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
-                                  tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
-        self.emit(Attention(run_id=rid, layer=0, kind="descriptor", side="src",
-                            query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
-        self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
-                                  src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
+        self._emit_matches(rid, pair, src, tgt, m)
         check()
 
-        # 3. robust hypothesis
-        verify = OverlapVerifier(src.xyz, tgt.xyz, cell=cfg.estimator.verify_cell) if cfg.estimator.verify_cell > 0 else None
+        # 3. robust hypothesis (LGR | RANSAC), ranked by the overlap it creates
+        e = cfg.estimator
+        verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
         est = self._estimate(m, verify)
         t = lap("estimator", t)
         self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
         check()
 
-        # 4. Gaussian superpoint registration (eq. 6-9), kept only if it explains the dense clouds better
-        T_coarse = est.T
+        # 4. Gaussian superpoint registration (eq. 6-9)
         details: dict[str, Any] = {"n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
                                    "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
                                    "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap}
-        gr = cfg.gaussian_registration
-        if gr.enabled and est.n_inliers >= 3:
-            g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
-                                      lambda_d=gr.lambda_d, gamma=gr.gamma, distance_scale=gr.distance_scale,
-                                      weighting=gr.weighting, candidates=gr.candidates,
-                                      max_iterations=gr.max_iterations, tolerance=gr.tolerance,
-                                      max_correction_deg=gr.max_correction_deg)
-            judge = verify or OverlapVerifier(src.xyz, tgt.xyz, cell=1.5 * cfg.preprocess.voxel)
-            f_seed, f_g = (float(f) for f in judge(np.stack([est.T, g.T])))
-            kept = g.rejected is None and f_g >= f_seed
-            details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
-                                                "fitness_seed": f_seed, "fitness": f_g, "kept": kept,
-                                                "rejected": g.rejected}
-            if kept:
-                T_coarse = g.T
+        T_coarse = est.T
+        if cfg.gaussian_registration.enabled and est.n_inliers >= 3:
+            T_coarse = self._gaussian_registration(src, tgt, est, verify, details)
             self.emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
                                  inlier_ratio=est.inlier_ratio))
             t = lap("gaussian_registration", t)
@@ -220,6 +197,41 @@ class Pipeline:
             self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings)
         timings["total"] = time.perf_counter() - t_start
         return self._with_metrics(result, pair)
+
+    def _emit_matches(self, rid: str, pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> None:
+        """Correspondences (superpoint, point) and the descriptor-similarity Attention event. With
+        ground truth, inlier masks for the viewers; nothing in the pipeline reads them."""
+        gt = pair.T_gt
+        sp_inl = pt_inl = None
+        if gt is not None:
+            sp_inl = _residual(gt, src.superpoints[m.sp_src], tgt.superpoints[m.sp_tgt]) < self.config.superpoints.voxel
+            pt_inl = _residual(gt, m.src_xyz, m.tgt_xyz) < metrics.IR_THRESHOLD
+        self.emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
+                                  scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
+                                  tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
+        self.emit(Attention(run_id=rid, layer=0, kind="descriptor", side="src",
+                            query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
+        self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
+                                  src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
+
+    def _gaussian_registration(self, src: SuperpointCloud, tgt: SuperpointCloud, est: Estimate, verify,
+                               details: dict[str, Any]) -> np.ndarray:
+        """Eq. 6-9 from the estimator's pose, kept only when the refined pose overlaps the target at
+        least as well (by the same verifier that ranked the hypotheses)."""
+        cfg = self.config
+        gr = cfg.gaussian_registration
+        g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
+                                  lambda_d=gr.lambda_d, gamma=gr.gamma, distance_scale=gr.distance_scale,
+                                  weighting=gr.weighting, candidates=gr.candidates,
+                                  max_iterations=gr.max_iterations, tolerance=gr.tolerance,
+                                  max_correction_deg=gr.max_correction_deg)
+        judge = verify or OverlapVerifier(src.xyz, tgt.xyz, cell=1.5 * cfg.preprocess.voxel)
+        f_seed, f_g = (float(f) for f in judge(np.stack([est.T, g.T])))
+        kept = g.rejected is None and f_g >= f_seed
+        details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
+                                            "fitness_seed": f_seed, "fitness": f_g, "kept": kept,
+                                            "rejected": g.rejected}
+        return g.T if kept else est.T
 
     def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings) -> None:
         """Run the fine stage from ``result.transform``, emitting one RefineStep per iteration."""
