@@ -193,8 +193,8 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         if v.dtype.kind == "f":
             a = v.astype(np.float64)
-            if not np.all(np.isfinite(a)):
-                return np.where(np.isfinite(a), a, np.nan).tolist()  # NaN -> serialized by caller
+            if not np.all(np.isfinite(a)):  # JSON has no NaN/Inf: they become null
+                return np.where(np.isfinite(a), a, None).astype(object).tolist()
             return a.tolist()
         return v.tolist()
     if isinstance(v, (np.floating,)):

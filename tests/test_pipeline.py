@@ -96,3 +96,9 @@ def test_coarse_none_uses_the_start_pose_and_learned_is_refused(pairs_dir):
         Pipeline(RegistrationConfig(matcher="learned"))
     with pytest.raises(ConfigError, match="start pose"):
         Pipeline(cfg).run(pair)
+
+
+def test_event_json_is_strict_json():
+    ev = E.CoarsePose(T=np.array([[np.nan, 1.0], [np.inf, 2.0]]), method="lgr", n_inliers=3, inlier_ratio=float("nan"))
+    d = json.loads(json.dumps(ev.to_json(), allow_nan=False))  # browsers reject NaN in JSON
+    assert d["T"] == [[None, 1.0], [None, 2.0]] and d["inlier_ratio"] is None and d["type"] == "CoarsePose"
