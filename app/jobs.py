@@ -1,0 +1,461 @@
+"""The debugger's job system: registration runs queued onto a small thread pool, persisted on disk.
+
+No HTTP here; ``app.main`` maps it onto routes (``KeyError`` -> 404, ``ConfigError`` -> 422, ...).
+
+Layout under ``home``::
+
+    jobs/<id>/job.json       the Job (status, timestamps, error, progress), written atomically
+    jobs/<id>/events.jsonl   one strict-JSON line per pipeline event: {"seq", "type", "data"}
+    jobs/<id>/result.json    RegistrationResult.to_json(), NaN/Inf as null (done jobs only)
+
+``seq`` is the 0-based line number in ``events.jsonl``, so an SSE stream resumes after a
+``Last-Event-ID`` with :meth:`JobStore.events` / :meth:`JobManager.wait_events`.
+
+A server that stops mid-run leaves jobs "queued"/"running" on disk; the next :class:`JobStore`
+marks them "failed" with error "interrupted" (:meth:`JobStore.rerun` / :meth:`JobManager.rerun`
+queue them again).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import queue
+import re
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gegs.config import RegistrationConfig
+from gegs.errors import GegsError
+from gegs.events import Event
+from gegs.pipeline import Cancelled, Pipeline
+from gegs.types import Pair
+
+log = logging.getLogger(__name__)
+
+STATUSES = ("queued", "running", "done", "failed", "cancelled")
+ACTIVE = ("queued", "running")
+FINAL = ("done", "failed", "cancelled")
+INTERRUPTED = "interrupted"
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def new_job_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+def sanitize(v: Any) -> Any:
+    """``v`` as strict JSON values: NaN/Inf -> None (recursively), numpy scalars/arrays -> Python,
+    tuples -> lists, dict keys -> str; anything else unknown -> its ``str``."""
+    if v is None or isinstance(v, (bool, str, int)):
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, np.ndarray):
+        return sanitize(v.tolist())
+    if isinstance(v, np.generic):
+        return sanitize(v.item())
+    if isinstance(v, dict):
+        return {str(k): sanitize(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [sanitize(x) for x in v]
+    if hasattr(v, "to_json"):
+        return sanitize(v.to_json())
+    return str(v)
+
+
+def dumps(v: Any) -> str:
+    """Strict JSON (``allow_nan=False``); the fast path skips :func:`sanitize` when it is not needed."""
+    try:
+        return json.dumps(v, allow_nan=False)
+    except (ValueError, TypeError):
+        return json.dumps(sanitize(v), allow_nan=False)
+
+
+def _one_line(e: BaseException) -> str:
+    msg = _ANSI.sub("", str(e)).strip()  # Open3D colors its errors
+    text = f"{type(e).__name__}: {msg}" if not isinstance(e, GegsError) or not msg else msg
+    first = text.splitlines()[0] if text else type(e).__name__
+    return first[:500]
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class Job:
+    """One registration run of ``pair_id`` with ``config`` (the dict as submitted)."""
+
+    id: str
+    pair_id: str
+    config: dict[str, Any] = field(default_factory=dict)
+    status: str = "queued"
+    created: float = field(default_factory=time.time)
+    started: float | None = None
+    finished: float | None = None
+    error: str | None = None
+    result: dict[str, Any] | None = None
+    progress: int = 0  # events seen
+
+    @property
+    def is_final(self) -> bool:
+        return self.status in FINAL
+
+    def to_json(self) -> dict[str, Any]:
+        return sanitize(asdict(self))
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Job:
+        known = {f.name for f in fields(cls)}
+        job = cls(**{k: v for k, v in d.items() if k in known})
+        if job.status not in STATUSES:
+            raise ValueError(f"unknown job status {job.status!r}")
+        return job
+
+
+class JobStore:
+    """Jobs on disk under ``home/jobs/<id>/`` (see the module doc), with an in-memory index.
+
+    Thread-safe: one lock per job around its file writes (and reads of ``events.jsonl``)."""
+
+    def __init__(self, home: str | Path) -> None:
+        self.home = Path(home)
+        self.root = self.home / "jobs"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._locks: dict[str, threading.RLock] = {}
+        self._jobs: dict[str, Job] = {}
+        self._load()
+
+    # -- paths and locks --------------------------------------------------------------------------
+    def dir(self, job_id: str) -> Path:
+        return self.root / job_id
+
+    def lock(self, job_id: str) -> threading.RLock:
+        with self._lock:
+            lk = self._locks.get(job_id)
+            if lk is None:
+                lk = self._locks[job_id] = threading.RLock()
+            return lk
+
+    def _load(self) -> None:
+        for d in sorted(p for p in self.root.iterdir() if p.is_dir()):
+            path = d / "job.json"
+            if not path.is_file():
+                continue
+            try:
+                job = Job.from_json(json.loads(path.read_text(encoding="utf-8")))
+            except (OSError, ValueError, TypeError) as e:
+                log.warning("skipping unreadable job %s: %s", path, e)
+                continue
+            if job.id != d.name:
+                log.warning("skipping job %s: its id %r does not match its folder", path, job.id)
+                continue
+            if job.status in ACTIVE:  # the server stopped while it was queued or running
+                job.status = "failed"
+                job.error = INTERRUPTED
+                job.finished = time.time()
+                self._jobs[job.id] = job
+                self.save(job)
+            else:
+                self._jobs[job.id] = job
+
+    # -- jobs -------------------------------------------------------------------------------------
+    def create(self, pair_id: str, config: dict[str, Any] | None = None) -> Job:
+        job = Job(id=new_job_id(), pair_id=pair_id, config=dict(config or {}))
+        self.dir(job.id).mkdir(parents=True, exist_ok=False)
+        with self._lock:
+            self._jobs[job.id] = job
+        self.save(job)
+        return job
+
+    def save(self, job: Job) -> None:
+        """Write ``job.json`` atomically (tmp + ``os.replace``); the result, once, to ``result.json``."""
+        with self.lock(job.id):
+            d = self.dir(job.id)
+            d.mkdir(parents=True, exist_ok=True)
+            meta = job.to_json()
+            result = meta.pop("result", None)
+            meta["has_result"] = result is not None
+            if result is not None and not (d / "result.json").is_file():
+                _atomic_write(d / "result.json", dumps(result))
+            _atomic_write(d / "job.json", dumps(meta))
+
+    def get(self, job_id: str) -> Job:
+        """The job, or ``KeyError``. A finished job's result is read back from ``result.json``."""
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        if job.result is None and job.status == "done":
+            path = self.dir(job_id) / "result.json"
+            if path.is_file():
+                try:
+                    job.result = json.loads(path.read_text(encoding="utf-8"))
+                except (OSError, ValueError) as e:
+                    log.warning("unreadable result %s: %s", path, e)
+        return job
+
+    def list(self) -> list[Job]:
+        """All jobs, newest first."""
+        with self._lock:
+            jobs = list(self._jobs.values())
+        return sorted(jobs, key=lambda j: j.created, reverse=True)
+
+    def rerun(self, job_id: str) -> Job:
+        """A fresh queued job with the same pair and config (the caller queues it)."""
+        old = self.get(job_id)
+        return self.create(old.pair_id, json.loads(json.dumps(old.config)))
+
+    # -- events -----------------------------------------------------------------------------------
+    def append_event(self, job_id: str, seq: int, event: Event | dict[str, Any]) -> dict[str, Any]:
+        """Append one line ``{"seq", "type", "data"}`` to ``events.jsonl``; returns that record."""
+        if isinstance(event, Event):
+            rec = {"seq": seq, "type": event.type, "data": event.to_json()}
+        else:
+            rec = {"seq": seq, "type": event.get("type", ""), "data": event}
+        line = dumps(rec)
+        with self.lock(job_id):
+            with open(self.dir(job_id) / "events.jsonl", "a", encoding="utf-8") as f:
+                f.write(line + "\n")
+        return rec
+
+    def events(self, job_id: str, after_seq: int = -1) -> list[dict[str, Any]]:
+        """The events with ``seq > after_seq`` (all by default), in order. Lines before are skipped
+        unparsed (``seq`` is the line number); a torn last line is ignored."""
+        if job_id not in self._jobs:
+            raise KeyError(job_id)
+        path = self.dir(job_id) / "events.jsonl"
+        out: list[dict[str, Any]] = []
+        with self.lock(job_id):
+            if not path.is_file():
+                return out
+            with open(path, encoding="utf-8") as f:
+                for i, line in enumerate(f):
+                    if i <= after_seq:
+                        continue
+                    try:
+                        out.append(json.loads(line))
+                    except ValueError:
+                        log.warning("job %s: unreadable event line %d", job_id, i)
+        return out
+
+
+Observer = Callable[[Event], None]
+
+
+class JobManager:
+    """Runs jobs on ``workers`` threads fed by a ``queue.Queue``.
+
+    Args:
+        store: where jobs live.
+        pair_loader: ``pair_id -> Pair``; raises ``KeyError`` for an unknown id (at :meth:`submit`).
+        workers: threads running registrations at once.
+        observers_factory: ``job -> [observer, ...]`` added after the event recorder (viser, rerun, ...).
+    """
+
+    def __init__(self, store: JobStore, pair_loader: Callable[[str], Pair], workers: int = 2,
+                 observers_factory: Callable[[Job], list[Observer]] | None = None) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.store = store
+        self.pair_loader = pair_loader
+        self.observers_factory = observers_factory
+        self._queue: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._conds: dict[str, threading.Condition] = {}
+        self._cancels: dict[str, threading.Event] = {}
+        self._pairs: dict[str, Pair] = {}
+        self._closed = False
+        self._threads = [threading.Thread(target=self._worker, name=f"gegs-job-worker-{i}", daemon=True)
+                         for i in range(workers)]
+        for t in self._threads:
+            t.start()
+
+    # -- public -----------------------------------------------------------------------------------
+    def submit(self, pair_id: str, config: dict[str, Any] | None = None) -> Job:
+        """Queue a run. Raises ``ConfigError`` for a bad config and whatever ``pair_loader`` raises
+        (``KeyError`` for an unknown pair) before anything is queued."""
+        if self._closed:
+            raise RuntimeError("the job manager is shut down")
+        config = dict(config or {})
+        Pipeline(RegistrationConfig.from_dict(config))  # ConfigError: bad keys/values/device/matcher
+        pair = self.pair_loader(pair_id)
+        job = self.store.create(pair_id, config)
+        self._enqueue(job, pair)
+        return job
+
+    def rerun(self, job_id: str) -> Job:
+        """Queue a fresh job with ``job_id``'s pair and config (e.g. one marked "interrupted")."""
+        old = self.store.get(job_id)
+        return self.submit(old.pair_id, old.config)
+
+    def get(self, job_id: str) -> Job:
+        return self.store.get(job_id)
+
+    def list(self) -> list[Job]:
+        return self.store.list()
+
+    def events(self, job_id: str, after_seq: int = -1) -> list[dict[str, Any]]:
+        return self.store.events(job_id, after_seq)
+
+    def cancel(self, job_id: str) -> Job:
+        """A queued job is cancelled at once; a running one when the pipeline next checks (it ends
+        "cancelled", or "done" if it finished first). A finished job is returned unchanged."""
+        job = self.store.get(job_id)
+        with self._cond(job_id):
+            if job.status == "queued":
+                self._finish(job, "cancelled", error="cancelled before it started")
+            elif job.status == "running":
+                ev = self._cancels.get(job_id)
+                if ev is not None:
+                    ev.set()
+        return job
+
+    def wait_events(self, job_id: str, after_seq: int = -1, timeout: float | None = 15.0) -> list[dict[str, Any]]:
+        """Events with ``seq > after_seq``; blocks up to ``timeout`` seconds until there are some or the
+        job ends (then returns what there is, possibly ``[]``)."""
+        job = self.store.get(job_id)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        cond = self._cond(job_id)
+        with cond:
+            while job.progress - 1 <= after_seq and not job.is_final:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    break
+                cond.wait(remaining)
+        return self.store.events(job_id, after_seq)
+
+    def wait(self, job_id: str, timeout: float | None = None) -> Job:
+        """Block until the job is final (or ``timeout``); returns the job."""
+        job = self.store.get(job_id)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        cond = self._cond(job_id)
+        with cond:
+            while not job.is_final:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    break
+                cond.wait(remaining)
+        return job
+
+    def shutdown(self, wait: bool = True, cancel: bool = True) -> None:
+        """Stop the workers. With ``cancel`` (default) queued jobs are cancelled and running ones asked
+        to stop; otherwise the workers drain the queue first."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if cancel:
+            for job in self.store.list():
+                if job.status in ACTIVE and job.id in self._conds:
+                    self.cancel(job.id)
+        for _ in self._threads:
+            self._queue.put(None)
+        if wait:
+            for t in self._threads:
+                t.join()
+
+    # -- internals --------------------------------------------------------------------------------
+    def _cond(self, job_id: str) -> threading.Condition:
+        with self._lock:
+            c = self._conds.get(job_id)
+            if c is None:
+                c = self._conds[job_id] = threading.Condition(self.store.lock(job_id))
+            return c
+
+    def _enqueue(self, job: Job, pair: Pair) -> None:
+        with self._lock:
+            self._pairs[job.id] = pair
+            self._cancels[job.id] = threading.Event()
+        self._cond(job.id)
+        self._queue.put(job.id)
+
+    def _finish(self, job: Job, status: str, *, error: str | None = None,
+                result: dict[str, Any] | None = None) -> None:
+        """Final state change; the caller holds the job's condition."""
+        job.status = status
+        job.error = error
+        job.result = result
+        job.finished = time.time()
+        try:
+            self.store.save(job)
+        except Exception:
+            log.exception("job %s: could not save its final state", job.id)
+        self._cond(job.id).notify_all()
+        with self._lock:
+            self._pairs.pop(job.id, None)
+
+    def _worker(self) -> None:
+        while True:
+            job_id = self._queue.get()
+            if job_id is None:
+                return
+            try:
+                self._run(job_id)
+            except Exception:  # a bug here must not kill the worker
+                log.exception("job %s: worker error", job_id)
+
+    def _run(self, job_id: str) -> None:
+        job = self.store.get(job_id)
+        cond = self._cond(job_id)
+        with self._lock:
+            pair = self._pairs.get(job_id)
+            cancel = self._cancels.get(job_id) or threading.Event()
+        with cond:
+            if job.status != "queued":  # cancelled while queued
+                return
+            job.status = "running"
+            job.started = time.time()
+            self.store.save(job)
+            cond.notify_all()
+        try:
+            try:
+                if pair is None:
+                    pair = self.pair_loader(job.pair_id)
+                extra = list(self.observers_factory(job)) if self.observers_factory is not None else []
+                pipe = Pipeline(RegistrationConfig.from_dict(job.config), observers=[self._recorder(job), *extra])
+                result = pipe.run(pair, run_id=job.id, cancel=cancel)
+            except Cancelled:
+                with cond:
+                    self._finish(job, "cancelled", error="cancelled")
+            except Exception as e:
+                log.info("job %s failed: %s", job_id, _one_line(e))
+                with cond:
+                    self._finish(job, "failed", error=_one_line(e))
+            else:
+                with cond:
+                    self._finish(job, "done", result=sanitize(result.to_json()))
+        finally:
+            with self._lock:
+                self._cancels.pop(job_id, None)
+                self._pairs.pop(job_id, None)
+
+    def _recorder(self, job: Job) -> Observer:
+        cond = self._cond(job.id)
+
+        def record(event: Event) -> None:
+            with cond:
+                self.store.append_event(job.id, job.progress, event)
+                job.progress += 1
+                cond.notify_all()
+
+        return record
