@@ -1,28 +1,78 @@
-"""``gegs-app``: the browser debugger's server.
-
-For now a placeholder that serves ``/api/health`` and the built-in demo pair's listing; the full
-debugger (uploads, jobs, SSE, viser scene, rerun recordings) lands with its own issue.
-"""
+"""``gegs-app``: the browser debugger's server (JSON API under ``/api``, the page at ``/``)."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
+from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
-from fastapi.responses import HTMLResponse
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
 
 import gegs
+from app.api import UploadLimitMiddleware, router
+from app.jobs import JobManager, JobStore
+from app.pairs import PairStore
+from gegs.errors import GegsError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+DEFAULT_MAX_UPLOAD_MB = 256
+log = logging.getLogger(__name__)
 
 
-def create_app() -> FastAPI:
-    app = FastAPI(title="GeGS debugger", version=gegs.__version__)
+def default_home() -> Path:
+    env = os.environ.get("GEGS_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".gegs"
 
-    @app.get("/api/health")
-    def health() -> dict:
-        return {"status": "ok", "version": gegs.__version__}
+
+def create_app(home: Path | None = None, data: Path | None = None, workers: int = 2,
+               max_upload_mb: int = DEFAULT_MAX_UPLOAD_MB) -> FastAPI:
+    home = Path(home).expanduser() if home is not None else default_home()
+    home.mkdir(parents=True, exist_ok=True)
+    pairs = PairStore(home, data)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = JobStore(home)
+        app.state.jobs = store
+        app.state.manager = JobManager(store, pair_loader=pairs.get, workers=workers)
+        try:
+            yield
+        finally:
+            app.state.manager.shutdown(wait=False)
+
+    app = FastAPI(title="GeGS debugger", version=gegs.__version__, lifespan=lifespan)
+    app.state.home = home
+    app.state.pairs = pairs
+    app.add_middleware(UploadLimitMiddleware, max_bytes=int(max_upload_mb * (1 << 20)))
+
+    @app.exception_handler(GegsError)
+    async def gegs_error(request: Request, exc: GegsError) -> JSONResponse:
+        return JSONResponse({"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__},
+                            status_code=400)
+
+    @app.exception_handler(KeyError)
+    async def key_error(request: Request, exc: KeyError) -> JSONResponse:
+        what = exc.args[0] if exc.args else "?"
+        return JSONResponse({"error": f"not found: {what!r}"}, status_code=404)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        return JSONResponse({"error": str(exc.detail), "detail": exc.detail}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        loc = ".".join(str(x) for x in first.get("loc", ()))
+        msg = f"request {loc}: {first.get('msg', 'invalid')}" if first else "invalid request"
+        return JSONResponse({"error": msg, "detail": [str(e) for e in errs][:10]}, status_code=422)
+
+    app.include_router(router)
 
     @app.get("/", response_class=HTMLResponse)
     def index() -> str:
@@ -37,8 +87,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", default="127.0.0.1", help="bind address (loopback by default)")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--data", help="a folder of npz pairs to list beside the demo pair")
+    p.add_argument("--home", help="where pairs and jobs are kept (default $GEGS_HOME or ~/.gegs)")
+    p.add_argument("--workers", type=int, default=2, help="registrations run at once")
+    p.add_argument("--max-upload-mb", type=float, default=None,
+                   help=f"upload size cap (default $GEGS_MAX_UPLOAD_MB or {DEFAULT_MAX_UPLOAD_MB})")
     args = p.parse_args(argv)
     import uvicorn
 
-    uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info")
+    max_mb = args.max_upload_mb
+    if max_mb is None:
+        max_mb = float(os.environ.get("GEGS_MAX_UPLOAD_MB", DEFAULT_MAX_UPLOAD_MB))
+    app = create_app(home=Path(args.home) if args.home else None, data=Path(args.data) if args.data else None,
+                     workers=args.workers, max_upload_mb=max_mb)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info")
     return 0

@@ -16,9 +16,11 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server():
+def server(tmp_path_factory):
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port)],
+    home = tmp_path_factory.mktemp("home")
+    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
+                             "--home", str(home)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     deadline = time.time() + 60

@@ -1,0 +1,233 @@
+"""The debugger's JSON API over real HTTP: uvicorn in a subprocess on a free port, httpx as the client."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from gegs.data.pairs import load_pair, save_pair
+from gegs.io import write_cloud
+from gegs.types import Pair, PointCloud
+
+CAP_MB = 1
+FAST = {"fine": {"enabled": False}}
+PAIR = "pairs/icl_lr1_f0000_f0004_clean.npz"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    home = tmp_path_factory.mktemp("home")
+    port = free_port()
+    env = dict(os.environ, GEGS_MAX_UPLOAD_MB=str(CAP_MB))
+    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
+                             "--home", str(home)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            if httpx.get(base + "/api/health", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    else:
+        proc.kill()
+        pytest.fail("server did not come up: " + proc.stdout.read().decode(errors="replace")[-2000:])
+    yield base
+    proc.terminate()
+    proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def small_pair(shared_data):
+    pair = load_pair(shared_data / PAIR)
+    sub = lambda c: PointCloud(c.xyz[::4].copy(), None if c.rgb is None else c.rgb[::4].copy(), c.name)  # noqa: E731
+    return Pair(sub(pair.src), sub(pair.tgt), pair.T_gt, dict(pair.meta), name=pair.name)
+
+
+def wait_done(base: str, job_id: str, timeout: float = 120) -> dict:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = httpx.get(f"{base}/api/jobs/{job_id}").json()
+        if job["status"] in ("done", "failed", "cancelled"):
+            return job
+        time.sleep(0.2)
+    pytest.fail(f"job {job_id} did not finish")
+
+
+def sse_events(base: str, job_id: str, last_event_id: str | None = None) -> list[dict]:
+    headers = {"Last-Event-ID": last_event_id} if last_event_id is not None else {}
+    out, cur = [], {}
+    with httpx.stream("GET", f"{base}/api/jobs/{job_id}/events", headers=headers, timeout=120) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if line == "":
+                if "data" in cur:
+                    out.append(cur)
+                cur = {}
+            elif line.startswith(":"):
+                continue
+            else:
+                key, _, value = line.partition(":")
+                cur[key] = value[1:] if value.startswith(" ") else value
+    return out
+
+
+def test_health_and_demo_listed(server):
+    assert httpx.get(server + "/api/health").json()["status"] == "ok"
+    pairs = httpx.get(server + "/api/pairs", timeout=60).json()
+    demo = next(p for p in pairs if p["id"] == "demo")
+    assert demo["source"] == "demo" and demo["n_src"] > 1000 and demo["has_gt"]
+    assert set(demo) >= {"id", "name", "n_src", "n_tgt", "has_gt", "source"}
+
+
+def test_upload_src_tgt(server, small_pair, tmp_path):
+    write_cloud(tmp_path / "s.ply", small_pair.src)
+    write_cloud(tmp_path / "t.ply", small_pair.tgt)
+    T = "\n".join(" ".join(f"{v:.12g}" for v in row) for row in small_pair.T_gt)
+    r = httpx.post(server + "/api/pairs", data={"T_gt": T},
+                   files={"src": ("s.ply", (tmp_path / "s.ply").read_bytes()),
+                          "tgt": ("t.PLY", (tmp_path / "t.ply").read_bytes())})
+    assert r.status_code == 201, r.text
+    pid = r.json()["id"]
+    listed = {p["id"]: p for p in httpx.get(server + "/api/pairs").json()}
+    assert listed[pid]["n_src"] == len(small_pair.src) and listed[pid]["has_gt"]
+    assert listed[pid]["source"] == "upload"
+
+
+def test_upload_pair_npz(server, small_pair, tmp_path):
+    save_pair(tmp_path / "p.npz", small_pair)
+    r = httpx.post(server + "/api/pairs", files={"pair": ("mine.npz", (tmp_path / "p.npz").read_bytes())})
+    assert r.status_code == 201, r.text
+    listed = {p["id"]: p for p in httpx.get(server + "/api/pairs").json()}
+    assert listed[r.json()["id"]]["name"] == "mine"
+
+
+def _npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def test_malformed_uploads(server, small_pair, tmp_path):
+    write_cloud(tmp_path / "s.ply", small_pair.src)
+    good = (tmp_path / "s.ply").read_bytes()
+    pts = np.random.default_rng(0).random((100, 3))
+    nan = np.full((100, 3), np.nan)
+    nan[::2] = np.inf
+    lying = b"ply\nformat ascii 1.0\nelement vertex 1000\nproperty float x\nproperty float y\n" \
+            b"property float z\nend_header\n0 0 0\n1 1 1\n"
+    cases = {
+        "empty": {"src": ("a.ply", b""), "tgt": ("b.ply", good)},
+        "truncated": {"src": ("a.ply", good[: len(good) // 2]), "tgt": ("b.ply", good)},
+        "garbage": {"src": ("a.ply", os.urandom(5000)), "tgt": ("b.ply", good)},
+        "lying header": {"src": ("a.ply", lying), "tgt": ("b.ply", good)},
+        "nan/inf": {"src": ("a.npy", _npy(nan)), "tgt": ("b.ply", good)},
+        "one point": {"src": ("a.npy", _npy(pts[:1])), "tgt": ("b.ply", good)},
+        "npz missing keys": {"pair": ("p.npz", _npz_bytes(src_xyz=pts))},
+        "unsupported suffix": {"src": ("a.exe", good), "tgt": ("b.ply", good)},
+        "traversal garbage": {"src": ("../../etc/x.ply", b"not a ply"), "tgt": ("b.ply", good)},
+        "only src": {"src": ("a.ply", good)},
+    }
+    for what, files in cases.items():
+        r = httpx.post(server + "/api/pairs", files=files)
+        assert r.status_code in (400, 422), (what, r.status_code, r.text)
+        msg = r.json()["error"]
+        assert isinstance(msg, str) and msg and "\n" not in msg, (what, msg)
+        assert "/upload-" not in msg and "/tmp" not in msg, (what, msg)  # no server-side paths
+        if what in ("truncated", "garbage", "lying header", "nan/inf", "one point"):
+            assert "upload 'src'" in msg and "a." in msg, (what, msg)  # names the field and the user's file
+    r = httpx.post(server + "/api/pairs", files={"src": ("a.ply", good), "tgt": ("b.ply", good)},
+                   data={"T_gt": "1 2 3"})
+    assert r.status_code == 400 and "transform" in r.json()["error"]
+    r = httpx.post(server + "/api/pairs", data={"x": "1"})
+    assert r.status_code == 400 and "no point clouds" in r.json()["error"]
+    # a traversal name is reduced to its suffix: read fine, nothing written outside
+    r = httpx.post(server + "/api/pairs", files={"src": ("../../../x.ply", good), "tgt": ("..\\..\\y.ply", good)})
+    assert r.status_code == 201, r.text
+    assert httpx.get(server + "/api/health").status_code == 200
+
+
+def _npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
+
+
+def test_oversize_413(server):
+    big = b"x" * int(CAP_MB * 1.5 * (1 << 20))
+    r = httpx.post(server + "/api/pairs", files={"src": ("a.ply", big), "tgt": ("b.ply", b"y")})
+    assert r.status_code == 413 and "too large" in r.json()["error"]
+
+    def chunks():  # a valid multipart start, then a file part that never ends (no Content-Length)
+        yield b'--abc\r\nContent-Disposition: form-data; name="src"; filename="a.ply"\r\n\r\n'
+        for _ in range(24):
+            yield b"z" * 65536
+        yield b"\r\n--abc--\r\n"
+
+    r = httpx.post(server + "/api/pairs", content=chunks(),
+                   headers={"content-type": "multipart/form-data; boundary=abc"})
+    assert r.status_code == 413 and "too large" in r.json()["error"]
+    assert httpx.get(server + "/api/health").status_code == 200
+
+
+def test_job_poll_and_sse(server):
+    r = httpx.post(server + "/api/jobs", json={"pair_id": "demo", "config": FAST}, timeout=60)
+    assert r.status_code == 201, r.text
+    jid = r.json()["id"]
+    events = sse_events(server, jid)  # joins while running (or late): replays from the start
+    job = wait_done(server, jid)
+    assert job["status"] == "done", job
+    T = np.asarray(job["result"]["transform"])
+    assert T.shape == (4, 4)
+    assert events[0]["event"] == "PairLoaded" and events[-1]["event"] == "Finished"
+    ids = [int(e["id"]) for e in events]
+    assert ids == sorted(ids) and len(set(ids)) == len(ids)
+    assert json.loads(events[-1]["data"])["type"] == "Finished"
+    mid = ids[len(ids) // 2]
+    later = sse_events(server, jid, last_event_id=str(mid))
+    assert [int(e["id"]) for e in later] == [i for i in ids if i > mid]
+    assert any(j["id"] == jid for j in httpx.get(server + "/api/jobs").json())
+
+
+def test_job_errors(server):
+    r = httpx.post(server + "/api/jobs", json={"pair_id": "nope"})
+    assert r.status_code == 404 and "error" in r.json()
+    r = httpx.post(server + "/api/jobs", json={"pair_id": "demo", "config": {"no_such_key": 1}})
+    assert r.status_code == 422 and r.json()["error"]
+    r = httpx.post(server + "/api/jobs", json={"config": {}})
+    assert r.status_code == 422
+    for method, path in [("GET", "/api/jobs/nope"), ("DELETE", "/api/jobs/nope"),
+                         ("GET", "/api/jobs/nope/events"), ("GET", "/api/jobs/nope/iterations/1")]:
+        r = httpx.request(method, server + path)
+        assert r.status_code == 404 and "nope" in r.json()["error"], (method, path, r.text)
+
+
+def test_fine_iterations_and_cancel(server):
+    jid = httpx.post(server + "/api/jobs", json={"pair_id": "demo"}, timeout=60).json()["id"]
+    victim = httpx.post(server + "/api/jobs", json={"pair_id": "demo"}, timeout=60).json()["id"]
+    r = httpx.delete(f"{server}/api/jobs/{victim}")
+    assert r.status_code == 200 and r.json()["id"] == victim
+    assert wait_done(server, victim)["status"] == "cancelled"
+    job = wait_done(server, jid)
+    assert job["status"] == "done", job
+    it = httpx.get(f"{server}/api/jobs/{jid}/iterations/1")
+    assert it.status_code == 200, it.text
+    body = it.json()
+    assert np.asarray(body["pose"]).shape == (4, 4) and "total" in body["losses"]
+    assert httpx.get(f"{server}/api/jobs/{jid}/iterations/{body['n_iterations'] + 1}").status_code == 404
