@@ -7,7 +7,11 @@ its absence is a failure.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,3 +28,38 @@ def shared_data() -> Path:
             pytest.fail(msg + " (CI=true: it must be present in CI)")
         pytest.skip(msg)
     return p
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def running_app(home: Path, env: dict | None = None):
+    """``gegs-app`` (uvicorn) in a subprocess on a free loopback port; yields its base URL."""
+    import httpx
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
+                             "--home", str(home)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=dict(os.environ, **(env or {})))
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            if httpx.get(base + "/api/health", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    else:
+        proc.kill()
+        pytest.fail("server did not come up: " + proc.stdout.read().decode(errors="replace")[-2000:])
+    try:
+        yield base
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -5,14 +5,12 @@ from __future__ import annotations
 import io
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 
 import httpx
 import numpy as np
 import pytest
+from conftest import running_app
 
 from gegs.data.pairs import load_pair, save_pair
 from gegs.io import write_cloud
@@ -23,33 +21,10 @@ FAST = {"fine": {"enabled": False}}
 PAIR = "pairs/icl_lr1_f0000_f0004_clean.npz"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    home = tmp_path_factory.mktemp("home")
-    port = free_port()
-    env = dict(os.environ, GEGS_MAX_UPLOAD_MB=str(CAP_MB))
-    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
-                             "--home", str(home)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        try:
-            if httpx.get(base + "/api/health", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    else:
-        proc.kill()
-        pytest.fail("server did not come up: " + proc.stdout.read().decode(errors="replace")[-2000:])
-    yield base
-    proc.terminate()
-    proc.wait(10)
+    with running_app(tmp_path_factory.mktemp("home"), env={"GEGS_MAX_UPLOAD_MB": str(CAP_MB)}) as base:
+        yield base
 
 
 @pytest.fixture(scope="module")
