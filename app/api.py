@@ -11,7 +11,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, Field
 from starlette.datastructures import UploadFile
@@ -209,10 +209,24 @@ def existing_job(job_id: str, request: Request):
         raise HTTPException(404, f"unknown job {job_id!r}") from None
 
 
+APP_DEFAULTS: dict[str, Any] = {"fine": {"record_renders": True}}  # the debugger shows the renders
+
+
+def with_app_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` over the app's defaults (a nested merge; what the user gave wins)."""
+    def merge(a: dict, b: dict) -> dict:
+        out = dict(a)
+        for k, v in b.items():
+            out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        return out
+
+    return merge(APP_DEFAULTS, config) if isinstance(config, dict) else config
+
+
 @router.post("/jobs", status_code=201)
 def submit_job(body: JobIn, request: Request):
     try:
-        job = _manager(request).submit(body.pair_id, body.config)
+        job = _manager(request).submit(body.pair_id, with_app_defaults(body.config))
     except ConfigError as e:
         return error(422, str(e))
     except KeyError:
@@ -268,6 +282,20 @@ async def job_events(request: Request, job=Depends(existing_job),
             return
 
 
+@router.post("/jobs/{job_id}/rerun", status_code=201)
+def rerun_job(request: Request, job=Depends(existing_job)):
+    """A fresh job with this job's pair and config (e.g. for one that came back "interrupted")."""
+    try:
+        new = _manager(request).rerun(job.id)
+    except KeyError:
+        return error(404, f"job {job.id!r}: its pair {job.pair_id!r} is gone")
+    return {"id": new.id, "status": new.status}
+
+
+def _render_url(job_id: str, name: str) -> str:
+    return f"/api/jobs/{job_id}/renders/{name}"
+
+
 @router.get("/jobs/{job_id}/iterations/{k}")
 def job_iteration(k: int, request: Request, job=Depends(existing_job)) -> dict[str, Any]:
     steps = [r for r in _manager(request).events(job.id) if r.get("type") == "RefineStep"]
@@ -275,7 +303,84 @@ def job_iteration(k: int, request: Request, job=Depends(existing_job)) -> dict[s
         raise HTTPException(404, f"job {job.id!r} has no iteration {k} ({len(steps)} recorded)")
     d = steps[k - 1]["data"]
     pose = d.get("T")
+    renders = {view: {side: _render_url(job.id, name) for side, name in r.items()}
+               for view, r in (d.get("renders") or {}).items()} if isinstance(d.get("renders"), dict) else {}
     return {"job_id": job.id, "iteration": k, "seq": steps[k - 1]["seq"], "stage": d.get("stage"),
             "step": d.get("iteration"), "pose": pose,
             "losses": {"photo": d.get("loss_photo"), "geo": d.get("loss_geo"), "total": d.get("loss_total")},
-            "n_iterations": len(steps)}
+            "renders": renders, "n_iterations": len(steps)}
+
+
+@router.get("/jobs/{job_id}/renders/{name}")
+def job_render(name: str, request: Request, job=Depends(existing_job)):
+    try:
+        path = request.app.state.jobs.render_path(job.id, name)
+    except ValueError:
+        raise HTTPException(404, f"job {job.id!r}: no render {name!r}") from None
+    if not path.is_file():
+        raise HTTPException(404, f"job {job.id!r}: no render {name!r}")
+    return FileResponse(path, media_type="image/png")
+
+
+@router.get("/jobs/{job_id}/result.json")
+def job_result(job=Depends(existing_job)):
+    if job.status != "done" or job.result is None:
+        raise HTTPException(409, f"job {job.id!r} has no result (status {job.status})")
+    return JSONResponse(job.result, headers={"Content-Disposition": f'attachment; filename="gegs-{job.id}.json"'})
+
+
+@router.get("/jobs/{job_id}/recording.rrd")
+def job_recording(request: Request, job=Depends(existing_job)):
+    """The job's rerun recording. Served only once the job is final: its recorder has been flushed and
+    disconnected by then (a recording still being written would arrive truncated)."""
+    cors = {"Access-Control-Allow-Origin": "*"}  # the rerun web viewer (another port) fetches it
+    if not job.is_final:
+        raise HTTPException(409, f"job {job.id!r} is {job.status}: its recording is complete when it ends",
+                            headers=cors)
+    path = request.app.state.jobs.dir(job.id) / "recording.rrd"
+    if not path.is_file():
+        raise HTTPException(404, f"job {job.id!r} has no recording (it ended before it started)", headers=cors)
+    return FileResponse(path, media_type="application/octet-stream", filename=f"gegs-{job.id}.rrd", headers=cors)
+
+
+def _host(request: Request) -> str:
+    return request.url.hostname or "127.0.0.1"
+
+
+def _scene_json(request: Request, scene) -> dict[str, Any]:
+    st = scene.state()
+    st["url"] = f"http://{_host(request)}:{st['port']}/"
+    return st
+
+
+@router.get("/jobs/{job_id}/scene")
+async def job_scene(request: Request, job=Depends(existing_job)) -> dict[str, Any]:
+    """The job's viser scene (opened, or rebuilt from its stored events): its port and URL, the step shown."""
+    scenes = request.app.state.scenes
+    scene = await run_in_threadpool(scenes.replay, job.id)
+    return _scene_json(request, scene)
+
+
+class StepIn(BaseModel):
+    step: int
+
+
+@router.post("/jobs/{job_id}/scene/step")
+async def job_scene_step(body: StepIn, request: Request, job=Depends(existing_job)) -> dict[str, Any]:
+    """Show step ``step`` of the pose history in the job's scene (what its slider does)."""
+    scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)
+    if not 0 <= body.step < max(scene.state()["n_steps"], 1):
+        raise HTTPException(422, f"step {body.step} is out of range: the scene has {scene.state()['n_steps']} steps")
+    await run_in_threadpool(scene.select, body.step)
+    return _scene_json(request, scene)
+
+
+@router.get("/viewer")
+def viewer_info(request: Request) -> dict[str, Any]:
+    """The live rerun web viewer (``rerun`` null with the reason when it is off)."""
+    v = request.app.state.viewer
+    if v is None or not v.running:
+        return {"rerun": None, "reason": getattr(request.app.state, "viewer_error", None) or "not running"}
+    h = _host(request)
+    return {"rerun": {"web_url": v.web_url(h), "web_port": v.web_port, "grpc_port": v.grpc_port,
+                      "file_viewer_prefix": f"http://{h}:{v.web_port}/?url="}}

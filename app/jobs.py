@@ -5,8 +5,12 @@ No HTTP here; ``app.main`` maps it onto routes (``KeyError`` -> 404, ``ConfigErr
 Layout under ``home``::
 
     jobs/<id>/job.json       the Job (status, timestamps, error, progress), written atomically
-    jobs/<id>/events.jsonl   one strict-JSON line per pipeline event: {"seq", "type", "data"}
+    jobs/<id>/events.jsonl   one strict-JSON line per pipeline event: {"seq", "type", "data"}; arrays of
+                             >= PACK_MIN elements (the clouds) packed as {"dtype", "shape", "base64"}
     jobs/<id>/result.json    RegistrationResult.to_json(), NaN/Inf as null (done jobs only)
+    jobs/<id>/renders/       the fine stage's renders as PNG, ``<iteration>_<view>_<src|tgt>.png``; in
+                             events.jsonl a RefineStep's ``renders`` is ``{view: {"src": file, "tgt": file}}``
+    jobs/<id>/recording.rrd  the rerun recording (written by the app's observer, complete once the job is final)
 
 ``seq`` is the 0-based line number in ``events.jsonl``, so an SSE stream resumes after a
 ``Last-Event-ID`` with :meth:`JobStore.events` / :meth:`JobManager.wait_events`.
@@ -18,6 +22,7 @@ queue them again).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -37,7 +42,7 @@ import numpy as np
 
 from gegs.config import RegistrationConfig
 from gegs.errors import GegsError
-from gegs.events import Event
+from gegs.events import Event, RefineStep
 from gegs.pipeline import Cancelled, Pipeline
 from gegs.types import Pair
 
@@ -48,6 +53,8 @@ ACTIVE = ("queued", "running")
 FINAL = ("done", "failed", "cancelled")
 INTERRUPTED = "interrupted"
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+PACK_MIN = 4096  # arrays this large are stored base64-packed in events.jsonl (gegs.events.pack_array)
+_RENDER_NAME = re.compile(r"\d{1,6}_[A-Za-z0-9]{1,32}_(src|tgt)\.png")
 
 
 def new_job_id() -> str:
@@ -225,11 +232,58 @@ class JobStore:
         old = self.get(job_id)
         return self.create(old.pair_id, json.loads(json.dumps(old.config)))
 
+    # -- renders ----------------------------------------------------------------------------------
+    def render_path(self, job_id: str, name: str) -> Path:
+        """``renders/<name>`` of a job; ``ValueError`` for a name that is not ``<int>_<view>_<src|tgt>.png``."""
+        if not _RENDER_NAME.fullmatch(name):
+            raise ValueError(f"bad render name {name!r}")
+        return self.dir(job_id) / "renders" / name
+
+    def save_renders(self, job_id: str, iteration: int,
+                     renders: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, dict[str, str]]:
+        """Write one RefineStep's renders as PNGs; returns ``{view: {"src": name, "tgt": name}}``."""
+        from PIL import Image
+
+        from gegs.viz import to_u8
+
+        d = self.dir(job_id) / "renders"
+        d.mkdir(parents=True, exist_ok=True)
+        out: dict[str, dict[str, str]] = {}
+        for view, pair in renders.items():
+            view_s = re.sub(r"[^A-Za-z0-9]", "", str(view))[:32] or "view"
+            out[str(view)] = {}
+            for side, img in zip(("src", "tgt"), pair, strict=True):
+                name = f"{int(iteration):04d}_{view_s}_{side}.png"
+                Image.fromarray(to_u8(img)).save(d / name, optimize=False, compress_level=1)
+                out[str(view)][side] = name
+        return out
+
+    def load_renders(self, job_id: str, data: dict[str, Any]) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
+        """The images of a stored RefineStep record's ``renders`` (None if it has none or they are gone)."""
+        from PIL import Image
+
+        refs = data.get("renders")
+        if not isinstance(refs, dict):
+            return None
+        out = {}
+        try:
+            for view, r in refs.items():
+                imgs = [np.asarray(Image.open(self.render_path(job_id, r[side])).convert("RGB")) for side in ("src", "tgt")]
+                out[view] = (imgs[0], imgs[1])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return out or None
+
     # -- events -----------------------------------------------------------------------------------
     def append_event(self, job_id: str, seq: int, event: Event | dict[str, Any]) -> dict[str, Any]:
-        """Append one line ``{"seq", "type", "data"}`` to ``events.jsonl``; returns that record."""
-        if isinstance(event, Event):
-            rec = {"seq": seq, "type": event.type, "data": event.to_json()}
+        """Append one line ``{"seq", "type", "data"}`` to ``events.jsonl``; returns that record.
+        A RefineStep's render images go to PNG files (:meth:`save_renders`), the line names them."""
+        if isinstance(event, RefineStep) and event.renders:
+            data = dataclasses.replace(event, renders=None).to_json(pack_min=PACK_MIN)
+            data["renders"] = self.save_renders(job_id, event.iteration, event.renders)
+            rec = {"seq": seq, "type": event.type, "data": data}
+        elif isinstance(event, Event):
+            rec = {"seq": seq, "type": event.type, "data": event.to_json(pack_min=PACK_MIN)}
         else:
             rec = {"seq": seq, "type": event.get("type", ""), "data": event}
         line = dumps(rec)
@@ -269,7 +323,10 @@ class JobManager:
         store: where jobs live.
         pair_loader: ``pair_id -> Pair``; raises ``KeyError`` for an unknown id (at :meth:`submit`).
         workers: threads running registrations at once.
-        observers_factory: ``job -> [observer, ...]`` added after the event recorder (viser, rerun, ...).
+        observers_factory: ``job -> [observer, ...]`` (viser, rerun, ...), called as the job starts. They get
+            each event before the event recorder (the scene should not wait for the JSON of a large
+            cloud); those with a ``close()`` are closed (drained) before the job is marked final, so a
+            final job's recording is complete.
     """
 
     def __init__(self, store: JobStore, pair_loader: Callable[[str], Pair], workers: int = 2,
@@ -432,8 +489,17 @@ class JobManager:
                 if pair is None:
                     pair = self.pair_loader(job.pair_id)
                 extra = list(self.observers_factory(job)) if self.observers_factory is not None else []
-                pipe = Pipeline(RegistrationConfig.from_dict(job.config), observers=[self._recorder(job), *extra])
-                result = pipe.run(pair, run_id=job.id, cancel=cancel)
+                try:
+                    pipe = Pipeline(RegistrationConfig.from_dict(job.config), observers=[*extra, self._recorder(job)])
+                    result = pipe.run(pair, run_id=job.id, cancel=cancel)
+                finally:
+                    for obs in extra:
+                        close = getattr(obs, "close", None)
+                        if callable(close):
+                            try:
+                                close()
+                            except Exception:
+                                log.exception("job %s: observer %r did not close cleanly", job_id, obs)
             except Cancelled:
                 with cond:
                     self._finish(job, "cancelled", error="cancelled")

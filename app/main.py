@@ -11,12 +11,16 @@ from pathlib import Path
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 import gegs
 from app.api import UploadLimitMiddleware, router
-from app.jobs import JobManager, JobStore
+from app.jobs import Job, JobManager, JobStore
 from app.pairs import PairStore
+from app.rerun_viewer import RerunViewer
+from app.viser_scene import SceneManager
 from gegs.errors import GegsError
+from gegs.events import QueuedObserver
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 DEFAULT_MAX_UPLOAD_MB = 256
@@ -28,25 +32,77 @@ def default_home() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".gegs"
 
 
+class _Closing:
+    """An observer run through a queue, with extra clean-up once the queue is drained."""
+
+    def __init__(self, observer, *after) -> None:
+        self._q = QueuedObserver(observer)
+        self._after = after
+        self._obs = observer
+
+    def __call__(self, event) -> None:
+        self._q(event)
+
+    def close(self) -> None:
+        self._q.close(timeout=120)
+        for f in self._after:
+            f()
+
+    def __repr__(self) -> str:
+        return f"_Closing({self._obs!r})"
+
+
+def _env_flag(name: str, default: bool) -> bool:
+    v = os.environ.get(name)
+    return default if v is None else v.strip().lower() not in ("0", "false", "no", "off", "")
+
+
 def create_app(home: Path | None = None, data: Path | None = None, workers: int = 2,
-               max_upload_mb: int = DEFAULT_MAX_UPLOAD_MB) -> FastAPI:
+               max_upload_mb: int = DEFAULT_MAX_UPLOAD_MB, host: str = "127.0.0.1",
+               rerun_viewer: bool | None = None, keep_scenes: int = 4) -> FastAPI:
+    """The app. ``host``: where the per-job viser servers and the live rerun viewer bind (the app's own
+    address). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
+    ``keep_scenes``: viser scenes of finished jobs kept open (older ones are closed, their memory freed)."""
     home = Path(home).expanduser() if home is not None else default_home()
     home.mkdir(parents=True, exist_ok=True)
     pairs = PairStore(home, data)
+    if rerun_viewer is None:
+        rerun_viewer = _env_flag("GEGS_RERUN_VIEWER", True)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        from gegs.recording import RerunRecorder
+
         store = JobStore(home)
+        viewer = RerunViewer(host) if rerun_viewer else None
+        if viewer is not None and not viewer.start():
+            app.state.viewer_error = viewer.error
+            viewer = None
+        scenes = SceneManager(host=host, keep=keep_scenes, events=store.events, load_renders=store.load_renders)
+
+        def observers(job: Job) -> list:
+            scene = scenes.create(job.id)
+            rec = RerunRecorder(store.dir(job.id) / "recording.rrd", recording_id=job.id,
+                                grpc_uri=viewer.grpc_uri if viewer is not None and viewer.running else None)
+            return [_Closing(scene, lambda: scenes.finished(job.id)), _Closing(rec, rec.close)]
+
         app.state.jobs = store
-        app.state.manager = JobManager(store, pair_loader=pairs.get, workers=workers)
+        app.state.viewer = viewer
+        app.state.scenes = scenes
+        app.state.manager = JobManager(store, pair_loader=pairs.get, workers=workers, observers_factory=observers)
         try:
             yield
         finally:
             app.state.manager.shutdown(wait=False)
+            scenes.close()
+            if viewer is not None:
+                viewer.stop()
 
     app = FastAPI(title="GeGS debugger", version=gegs.__version__, lifespan=lifespan)
     app.state.home = home
     app.state.pairs = pairs
+    app.state.viewer = None
+    app.state.viewer_error = None if rerun_viewer else "off (--no-rerun-viewer or GEGS_RERUN_VIEWER=0)"
     app.add_middleware(UploadLimitMiddleware, max_bytes=int(max_upload_mb * (1 << 20)))
 
     @app.exception_handler(GegsError)
@@ -73,6 +129,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         return JSONResponse({"error": msg, "detail": [str(e) for e in errs][:10]}, status_code=422)
 
     app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", response_class=HTMLResponse)
     def index() -> str:
@@ -89,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="a folder of npz pairs to list beside the demo pair")
     p.add_argument("--home", help="where pairs and jobs are kept (default $GEGS_HOME or ~/.gegs)")
     p.add_argument("--workers", type=int, default=2, help="registrations run at once")
+    p.add_argument("--no-rerun-viewer", action="store_true", help="do not start the live rerun web viewer")
     p.add_argument("--max-upload-mb", type=float, default=None,
                    help=f"upload size cap (default $GEGS_MAX_UPLOAD_MB or {DEFAULT_MAX_UPLOAD_MB})")
     args = p.parse_args(argv)
@@ -98,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     if max_mb is None:
         max_mb = float(os.environ.get("GEGS_MAX_UPLOAD_MB", DEFAULT_MAX_UPLOAD_MB))
     app = create_app(home=Path(args.home) if args.home else None, data=Path(args.data) if args.data else None,
-                     workers=args.workers, max_upload_mb=max_mb)
+                     workers=args.workers, max_upload_mb=max_mb, host=args.host,
+                     rerun_viewer=False if args.no_rerun_viewer else None)
     uvicorn.run(app, host=args.host, port=args.port, log_level="info")
     return 0

@@ -35,11 +35,20 @@ class Event:
     def type(self) -> str:
         return type(self).__name__
 
-    def to_json(self) -> dict[str, Any]:
-        """JSON-ready dict (arrays as nested lists, NaN/Inf as None)."""
+    def to_json(self, pack_min: int | None = None) -> dict[str, Any]:
+        """JSON-ready dict (arrays as nested lists, NaN/Inf as None).
+
+        With ``pack_min``, arrays of at least that many elements are packed instead: ``{"dtype":
+        "float32"|"int32"|..., "shape": [...], "base64": <little-endian bytes>}`` (a 60k-point cloud is
+        ~1 MB instead of ~15 MB of digits, and ~100x faster to write). :func:`event_from_json` reads both.
+        """
         out: dict[str, Any] = {"type": self.type}
         for f in fields(self):
-            out[f.name] = _jsonable(getattr(self, f.name))
+            v = getattr(self, f.name)
+            if pack_min is not None and isinstance(v, np.ndarray) and v.size >= pack_min:
+                out[f.name] = pack_array(v)
+            else:
+                out[f.name] = _jsonable(v)
         return out
 
 
@@ -109,6 +118,19 @@ class CoarsePose(Event):
 
 
 @dataclass(frozen=True, kw_only=True)
+class RenderViews(Event):
+    """The fixed virtual cameras whose renders the RefineStep events carry (``cfg.fine.record_renders``),
+    in the target frame; emitted once, before the first such RefineStep."""
+
+    names: tuple[str, ...]  # ("view0", ...), the keys of RefineStep.renders
+    viewmats: np.ndarray  # (V, 4, 4) world (target frame) -> camera, OpenCV axes (x right, y down, z forward)
+    Ks: np.ndarray  # (V, 3, 3) pinhole intrinsics in pixels
+    width: int
+    height: int
+    stage: str = "fine"
+
+
+@dataclass(frozen=True, kw_only=True)
 class RefineStep(Event):
     """One fine-refinement iteration (eq. 10-17)."""
 
@@ -139,6 +161,67 @@ class Failed(Event):
 
 
 Observer = Callable[[Event], None]
+
+EVENT_TYPES: dict[str, type[Event]] = {c.__name__: c for c in (
+    PairLoaded, SuperpointGaussians, Correspondences, Attention, CoarsePose, RenderViews, RefineStep, Finished,
+    Failed)}
+_INT_ARRAYS = {"src_idx", "tgt_idx", "query_idx", "key_idx"}
+
+
+def pack_array(a: np.ndarray) -> dict[str, Any]:
+    """A numpy array as ``{"dtype", "shape", "base64"}``: floats as float32 (NaN/Inf kept), ints as int32
+    when they fit (else int64), bools as uint8; little-endian, C order."""
+    import base64
+
+    a = np.asarray(a)
+    if a.dtype.kind == "f":
+        a = a.astype("<f4")
+    elif a.dtype.kind == "b":
+        a = a.astype("u1")
+    elif a.dtype.kind in "iu":
+        big = a.size and (a.max() > np.iinfo(np.int32).max or a.min() < np.iinfo(np.int32).min)
+        a = a.astype("<i8" if big else "<i4")
+    dtype = {"f": "float32", "u": "uint8", "i": "int64" if a.dtype.itemsize == 8 else "int32"}[a.dtype.kind]
+    return {"dtype": dtype, "shape": list(a.shape), "base64": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
+
+
+def unpack_array(d: dict[str, Any]) -> np.ndarray:
+    """Inverse of :func:`pack_array`."""
+    import base64
+
+    dt = {"float32": "<f4", "int32": "<i4", "int64": "<i8", "uint8": "u1"}[d["dtype"]]
+    return np.frombuffer(base64.b64decode(d["base64"]), dtype=dt).reshape(d["shape"]).copy()
+
+
+def event_from_json(d: dict[str, Any]) -> Event:
+    """Rebuild an event from :meth:`Event.to_json` output (e.g. a line of a job's events.jsonl), so a
+    viewer can replay a stored run. Lists become numpy arrays (nulls -> NaN), ``renders`` and
+    ``Finished.result`` stay as given (dicts). Raises ``ValueError`` for an unknown type."""
+    cls = EVENT_TYPES.get(str(d.get("type", "")))
+    if cls is None:
+        raise ValueError(f"unknown event type {d.get('type')!r}; expected one of {sorted(EVENT_TYPES)}")
+    kw: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        if isinstance(v, dict) and "base64" in v and "dtype" in v:
+            v = unpack_array(v)
+            if f.name == "inlier_mask":
+                v = v.astype(bool)
+        elif isinstance(v, list) and f.name not in ("names",):
+            if f.name in _INT_ARRAYS:
+                v = np.asarray(v, dtype=np.int64)
+            elif f.name == "inlier_mask":
+                v = np.asarray(v, dtype=bool)
+            else:  # numpy turns None (JSON null) into NaN for float dtypes
+                v = np.asarray(v, dtype=np.float64)
+        elif f.name == "names" and isinstance(v, list):
+            v = tuple(v)
+        elif f.type in ("float",) and v is None:
+            v = float("nan")
+        kw[f.name] = v
+    return cls(**kw)
 
 
 class Dispatcher:

@@ -4,7 +4,7 @@
          -> superpoint / point matching               Correspondences, Attention
          -> robust hypothesis (LGR | RANSAC)          CoarsePose(method='lgr'|'ransac')
          -> Gaussian superpoint registration (6-9)    CoarsePose(method='gaussian')
-         -> fine refinement (eq. 10-17, optional)       RefineStep x iterations
+         -> fine refinement (eq. 10-17, optional)     RenderViews (with record_renders), RefineStep x iterations
          -> RegistrationResult                        Finished | Failed
 
 Inference never reads ``pair.T_gt``; when it is known, the result carries metrics and the
@@ -35,6 +35,7 @@ from gegs.events import (
     Observer,
     PairLoaded,
     RefineStep,
+    RenderViews,
     SuperpointGaussians,
 )
 from gegs.registration.estimators import Estimate, lgr, ransac
@@ -245,9 +246,14 @@ class Pipeline:
                                  loss_photo=info["loss_photo"], loss_geo=info["loss_geo"],
                                  loss_total=info["loss_total"], renders=images))
 
+        def on_views(v) -> None:
+            self.emit(RenderViews(run_id=rid, names=tuple(f"view{k}" for k in range(len(v.viewmats))),
+                                  viewmats=np.asarray(v.viewmats), Ks=np.asarray(v.Ks), width=int(v.width),
+                                  height=int(v.height)))
+
         fr = refine(pair.src.xyz, pair.src.colors_or_grey(), pair.tgt.xyz, pair.tgt.colors_or_grey(),
                     result.transform, fc, superpoints=superpoints, on_step=on_step,
-                    should_stop=(lambda: cancel.is_set()) if cancel is not None else None)
+                    should_stop=(lambda: cancel.is_set()) if cancel is not None else None, on_views=on_views)
         if cancel is not None and cancel.is_set():
             raise Cancelled("cancelled")
         result.transform = fr.T

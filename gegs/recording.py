@@ -15,6 +15,7 @@ Layout (the world frame is the target's frame):
                                  one is known); every CoarsePose re-logs the stored lines with the new pose.
                                  Lines are not moved by the fine steps (their change is tiny).
 - ``loss/{total,photo,geo}``     Scalars, one per RefineStep (non-finite values are skipped).
+- ``world/cameras/{view}``       Pinhole + Transform3D of each fixed render view (RenderViews).
 - ``renders/{view}/{src,tgt}``   Images of each RefineStep (``cfg.fine.record_renders = True``).
 - ``log``                        TextLog: the pair, each coarse pose, Finished (success, reason), Failed.
 
@@ -36,6 +37,7 @@ from gegs.events import (
     Finished,
     PairLoaded,
     RefineStep,
+    RenderViews,
     SuperpointGaussians,
 )
 
@@ -44,49 +46,10 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
+from gegs.viz import downsample_idx, gaussian_ellipsoids, line_colors  # noqa: E402,F401 (re-exported)
+from gegs.viz import to_u8 as _u8  # noqa: E402
+
 TIMELINE = "iteration"
-_GREEN = np.array([40, 200, 60], np.uint8)
-_RED = np.array([220, 40, 40], np.uint8)
-
-
-def downsample_idx(n: int, max_points: int, seed: int = 0) -> np.ndarray | None:
-    """Sorted indices of a deterministic random subset of ``max_points`` out of ``n`` (None: keep all)."""
-    if max_points <= 0 or n <= max_points:
-        return None
-    return np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
-
-
-def gaussian_ellipsoids(covariances: np.ndarray, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(K,3,3) covariances -> (half_sizes (K,3) = sigma * sqrt(eigenvalues), quaternions (K,4) xyzw)."""
-    from scipy.spatial.transform import Rotation
-
-    C = np.asarray(covariances, np.float64).reshape(-1, 3, 3)
-    C = 0.5 * (C + np.swapaxes(C, 1, 2))
-    w, V = np.linalg.eigh(C)
-    V = V.copy()
-    V[np.linalg.det(V) < 0, :, 2] *= -1  # proper rotations
-    half = sigma * np.sqrt(np.clip(w, 0.0, None))
-    quat = Rotation.from_matrix(V).as_quat()  # scipy: x, y, z, w (rerun's order)
-    return half.astype(np.float32), quat.astype(np.float32)
-
-
-def _u8(rgb: np.ndarray) -> np.ndarray:
-    a = np.asarray(rgb)
-    if a.dtype == np.uint8:
-        return a
-    return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-
-
-def _line_colors(scores: np.ndarray, inlier_mask: np.ndarray | None) -> np.ndarray:
-    if inlier_mask is not None:
-        return np.where(np.asarray(inlier_mask, bool)[:, None], _GREEN, _RED).astype(np.uint8)
-    s = np.asarray(scores, np.float64)
-    if s.size == 0:
-        return np.zeros((0, 3), np.uint8)
-    lo, hi = np.nanmin(s), np.nanmax(s)
-    u = np.zeros_like(s) if not np.isfinite(hi - lo) or hi <= lo else (s - lo) / (hi - lo)
-    u = np.nan_to_num(u)[:, None]
-    return ((1 - u) * _RED + u * _GREEN).astype(np.uint8)
 
 
 def default_blueprint(views: list[str] | tuple[str, ...] = ()) -> rrb.Blueprint:
@@ -105,18 +68,21 @@ def default_blueprint(views: list[str] | tuple[str, ...] = ()) -> rrb.Blueprint:
 class RerunRecorder:
     """Pipeline observer writing one rerun recording to ``path`` (an ``.rrd`` file).
 
-    ``close()`` flushes and disconnects (idempotent); it runs by itself on Finished/Failed. Events after
+    With ``grpc_uri`` the same stream also goes to a live viewer. ``close()`` flushes and disconnects (idempotent); it runs by itself on Finished/Failed. Events after
     close are ignored. Usable as a context manager.
     """
 
     def __init__(self, path: str | os.PathLike, *, app_id: str = "gegs", recording_id: str | None = None,
-                 max_points: int = 200_000, sigma: float = 1.0) -> None:
+                 max_points: int = 200_000, sigma: float = 1.0, grpc_uri: str | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_points = int(max_points)
         self.sigma = float(sigma)
         self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
-        self.rec.set_sinks(rr.FileSink(str(self.path)), default_blueprint=default_blueprint())
+        sinks = [rr.FileSink(str(self.path))]
+        if grpc_uri:  # also stream to a live viewer (e.g. ``rerun+http://127.0.0.1:9876/proxy``)
+            sinks.append(rr.GrpcSink(grpc_uri))
+        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint())
         self._closed = False
         self._T_coarse = np.eye(4)
         self._corr: dict[str, Correspondences] = {}
@@ -181,7 +147,7 @@ class RerunRecorder:
         b = np.asarray(ev.tgt_xyz, np.float64)
         strips = np.stack([a, b], axis=1).astype(np.float32)  # (K, 2, 3)
         self.rec.log(f"world/correspondences/{ev.kind}",
-                     rr.LineStrips3D(strips, colors=_line_colors(ev.scores, ev.inlier_mask),
+                     rr.LineStrips3D(strips, colors=line_colors(ev.scores, ev.inlier_mask),
                                      radii=rr.Radius.ui_points(1.0)))
 
     def _on_Correspondences(self, ev: Correspondences) -> None:
@@ -197,6 +163,13 @@ class RerunRecorder:
             self._log_corr(c)
         self.rec.log("log", rr.TextLog(f"coarse pose ({ev.method}): {ev.n_inliers} inliers, "
                                        f"ratio {ev.inlier_ratio:.3f}", level=rr.TextLogLevel.INFO))
+
+    def _on_RenderViews(self, ev: RenderViews) -> None:
+        self._t(0)
+        for name, V, K in zip(ev.names, ev.viewmats, ev.Ks, strict=True):
+            c2w = np.linalg.inv(np.asarray(V, np.float64))
+            self.rec.log(f"world/cameras/{name}", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]),
+                         rr.Pinhole(image_from_camera=np.asarray(K, np.float32), width=ev.width, height=ev.height))
 
     def _on_RefineStep(self, ev: RefineStep) -> None:
         self.n_refine += 1

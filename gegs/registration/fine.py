@@ -401,6 +401,7 @@ def refine(
     settings: FineConfig | None = None, *, superpoints: tuple[GaussianSet, GaussianSet] | None = None,
     on_step: Callable[[dict[str, Any], dict | None], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    on_views: Callable[[Any], None] | None = None,
 ) -> FineResult:
     """Refine ``T0`` (src -> tgt) coarse to fine over ``settings.levels`` (module docstring)."""
     s = settings or FineConfig()
@@ -413,6 +414,8 @@ def refine(
     res.photometric = photo
     levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints, photo=photo)
     recorder = Recorder(src_xyz, src_rgb, tgt_xyz, tgt_rgb, T, s) if s.record_renders and on_step else None
+    if recorder is not None and on_views is not None:
+        on_views(recorder.views)  # the fixed cameras of the renders attached to every step
     it_global = 0
     judges: list[Callable[[np.ndarray], float]] = []
     for li, (lv, n_it) in enumerate(zip(levels, s.iterations, strict=True)):

@@ -1,0 +1,108 @@
+"""The live rerun web viewer: rerun's own bundled viewer (the ``rerun`` CLI of rerun-sdk) as a child
+process, bound to the app's host, with analytics off.
+
+Every job's recording streams to its gRPC server (``grpc_uri``) as well as to the job's ``.rrd`` file;
+the page links to ``web_url``. Finished recordings open in the same viewer with
+``{web_viewer}/?url=<app>/api/jobs/<id>/recording.rrd`` (the app sends the CORS header for that).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from urllib.parse import quote
+
+log = logging.getLogger(__name__)
+
+
+def _free_port(host: str) -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def rerun_binary() -> str | None:
+    """The ``rerun`` CLI beside this Python (the venv's), else on PATH."""
+    here = Path(sys.executable).parent / "rerun"
+    if here.is_file() and os.access(here, os.X_OK):
+        return str(here)
+    return shutil.which("rerun")
+
+
+class RerunViewer:
+    """``rerun --serve-web`` on ``host``: a gRPC server (``grpc_port``) and the web viewer (``web_port``).
+
+    ``start()`` returns False (and logs why) when the CLI is missing or does not come up; the app then
+    works without the live viewer (the .rrd downloads still work)."""
+
+    def __init__(self, host: str = "127.0.0.1", grpc_port: int = 0, web_port: int = 0,
+                 memory_limit: str = "1GiB") -> None:
+        self.host = host
+        self.grpc_port = grpc_port or _free_port(host)
+        self.web_port = web_port or _free_port(host)
+        self.memory_limit = memory_limit
+        self.proc: subprocess.Popen | None = None
+        self.error: str | None = None
+
+    @property
+    def grpc_uri(self) -> str:
+        return f"rerun+http://{self.host}:{self.grpc_port}/proxy"
+
+    def web_url(self, host: str | None = None) -> str:
+        """The viewer connected to the live stream (``host``: how the browser reaches this machine)."""
+        h = host or self.host
+        return f"http://{h}:{self.web_port}/?url={quote(f'rerun+http://{h}:{self.grpc_port}/proxy', safe='')}"
+
+    def file_url(self, rrd_url: str, host: str | None = None) -> str:
+        return f"http://{host or self.host}:{self.web_port}/?url={quote(rrd_url, safe='')}"
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def start(self, timeout: float = 15.0) -> bool:
+        exe = rerun_binary()
+        if exe is None:
+            self.error = "the rerun CLI was not found (pip install rerun-sdk)"
+            log.warning("live rerun viewer off: %s", self.error)
+            return False
+        cmd = [exe, "--serve-web", "--bind", self.host, "--port", str(self.grpc_port),
+               "--web-viewer-port", str(self.web_port), "--server-memory-limit", self.memory_limit]
+        env = dict(os.environ, RERUN_ANALYTICS="0")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                self.error = f"rerun exited with status {self.proc.returncode}"
+                break
+            try:
+                with socket.create_connection((self.host, self.web_port), timeout=0.5), \
+                        socket.create_connection((self.host, self.grpc_port), timeout=0.5):
+                    log.info("live rerun viewer at %s", self.web_url())
+                    return True
+            except OSError:
+                time.sleep(0.1)
+        else:
+            self.error = f"rerun did not open ports {self.grpc_port}/{self.web_port} in {timeout:g} s"
+        log.warning("live rerun viewer off: %s", self.error)
+        self.stop()
+        return False
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.proc = None

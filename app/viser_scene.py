@@ -1,0 +1,532 @@
+"""The viser scene of a job: an observer of pipeline events (in-process), one viser server per job.
+
+Why one server per job: viser's scene is shared by every browser on a server, so one server per job
+lets two people look at two jobs at once, and closing the server releases the job's scene at once.
+A server starts in ~30 ms; :class:`SceneManager` keeps the scenes of running jobs and the most recent
+finished ones, and rebuilds an evicted or pre-restart scene from the job's ``events.jsonl``.
+
+Scene tree (the world frame is the target's frame)::
+
+    /tgt/cloud  /tgt/gaussians          the target cloud and its superpoint Gaussians (splats)
+    /src                                a frame holding the source pose of the selected step
+    /src/cloud  /src/gaussians          the source cloud and Gaussians in the *source* frame (never re-sent)
+    /matches/superpoint  /matches/point correspondences; green/red by ground truth, else a score ramp
+    /attention/{lines,keys}             the picked superpoint's top-k keys (width/size ~ weight)
+    /cameras/view{k}                    the fixed render views, showing the selected step's source render
+
+GUI: a "Step" slider over the pose history [input, coarse (estimator), coarse (Gaussian registration),
+fine iteration 1..N] that moves ``/src`` and swaps the renders without re-sending any cloud; the loss
+plot (x = fine iteration); layer toggles; attention picking (a number, or click near a superpoint).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gegs.events import (
+    Attention,
+    CoarsePose,
+    Correspondences,
+    Event,
+    Failed,
+    Finished,
+    PairLoaded,
+    RefineStep,
+    RenderViews,
+    SuperpointGaussians,
+)
+from gegs.viz import downsample_idx, line_colors, point_spacing, to_u8
+
+log = logging.getLogger(__name__)
+
+MAX_POINTS = 200_000
+TOP_K = 8
+LAYERS = (("src_cloud", "source cloud", True), ("tgt_cloud", "target cloud", True),
+          ("src_gaussians", "source Gaussians", False), ("tgt_gaussians", "target Gaussians", False),
+          ("superpoint_matches", "superpoint matches", True), ("point_matches", "point matches", False),
+          ("attention", "attention", True), ("cameras", "virtual cameras", True))
+
+
+def wxyz_from_R(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z), viser's order."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(np.asarray(R, np.float64)).as_quat()
+    return np.array([w, x, y, z])
+
+
+@dataclass
+class Step:
+    """One entry of the pose history the slider walks."""
+
+    label: str
+    T: np.ndarray  # (4, 4) src -> tgt
+    iteration: int = 0  # fine iteration (0 before the fine stage)
+    renders: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+    loss_total: float | None = None
+
+
+class JobScene:
+    """A viser server showing one job; call it with events (it is a pipeline observer).
+
+    Thread-safe: events arrive on the pipeline's (or a queue's) thread, GUI callbacks on viser's.
+    ``first_event_at`` is the wall-clock time the first event reached the scene (for the latency figure).
+    """
+
+    def __init__(self, job_id: str, host: str = "127.0.0.1", max_points: int = MAX_POINTS) -> None:
+        import viser
+
+        self.job_id = job_id
+        self.max_points = int(max_points)
+        self.server = viser.ViserServer(host=host, port=0, label=f"GeGS job {job_id}", verbose=False)
+        self.port = self.server.get_port()
+        self.server.gui.configure_theme(show_share_button=False, control_width="medium")
+        self._lock = threading.RLock()
+        self.first_event_at: float | None = None
+        self.n_events = 0
+        self.status = "waiting"
+        self.steps: list[Step] = []
+        self.shown = -1
+        self._follow = True
+        self._losses: list[tuple[int, float, float, float]] = []
+        self._corr: dict[str, Correspondences] = {}
+        self._attention: Attention | None = None
+        self._sp: dict[str, np.ndarray] = {}  # side -> superpoint centers (own frame)
+        self._views: RenderViews | None = None
+        self._handles: dict[str, Any] = {}
+        self._scale = 1.0
+        self._closed = False
+        self._build_gui()
+        self._handles["src_frame"] = self.server.scene.add_frame("/src", show_axes=False)
+
+    # -- GUI --------------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        self._md_status = gui.add_markdown(f"**Job `{self.job_id}`**: waiting for events")
+        with gui.add_folder("Step"):
+            self.slider = gui.add_slider("step", min=0, max=1, step=1, initial_value=0, disabled=True,
+                                         hint="pose history: input, coarse, then each fine iteration")
+            self._md_step = gui.add_markdown("showing: -")
+        self.slider.on_update(lambda _: self._on_slider())
+        with gui.add_folder("Loss"):
+            import viser.uplot as uplot  # noqa: F401 (typed dicts; plain dicts work too)
+
+            self.plot = gui.add_uplot(
+                data=(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)),
+                series=({"label": "iteration"}, {"label": "total", "stroke": "#222", "width": 2},
+                        {"label": "photo", "stroke": "#d62728"}, {"label": "geo", "stroke": "#1f77b4"}),
+                scales={"x": {"time": False, "auto": True}, "y": {"auto": True}}, aspect=1.6,
+                title="fine-stage loss")
+        with gui.add_folder("Layers"):
+            self.layers = {}
+            for key, label, on in LAYERS:
+                cb = gui.add_checkbox(label, on)
+                cb.on_update(lambda _, k=key: self._apply_visibility(k))
+                self.layers[key] = cb
+        with gui.add_folder("Attention"):
+            self.query = gui.add_number("source superpoint", -1, min=-1, step=1,
+                                        hint="-1: none. Or click 'pick' then click near a source superpoint")
+            self.query.on_update(lambda _: self._draw_attention())
+            self.pick = gui.add_button("pick in scene")
+            self.pick.on_click(lambda ev: self._start_pick(ev.client))
+            self._md_att = gui.add_markdown("")
+        self._renders_folder = gui.add_folder("Renders", expand_by_default=False)
+        with self._renders_folder:
+            self._md_renders = gui.add_markdown("renders appear with the fine stage")
+            self._render_imgs: dict[str, Any] = {}
+
+    def _apply_visibility(self, key: str | None = None) -> None:
+        with self._lock:
+            names = {"src_cloud": ["src_cloud"], "tgt_cloud": ["tgt_cloud"], "src_gaussians": ["src_gaussians"],
+                     "tgt_gaussians": ["tgt_gaussians"], "superpoint_matches": ["matches_superpoint"],
+                     "point_matches": ["matches_point"], "attention": ["att_lines", "att_keys"],
+                     "cameras": [h for h in self._handles if h.startswith("camera_")]}
+            for k in [key] if key else list(names):
+                for h in names[k]:
+                    if h in self._handles:
+                        self._handles[h].visible = bool(self.layers[k].value)
+
+    def _put(self, key: str, handle: Any, layer: str | None = None) -> None:
+        """Keep ``handle`` under ``key``; viser already dropped the older node of the same name."""
+        self._handles[key] = handle
+        if layer is not None:
+            handle.visible = bool(self.layers[layer].value)
+
+    # -- events -----------------------------------------------------------------------------------
+    def __call__(self, event: Event) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            handler = getattr(self, f"_on_{type(event).__name__}", None)
+            if handler is not None:
+                handler(event)
+            self.n_events += 1
+            if self.first_event_at is None:
+                self.first_event_at = time.time()
+
+    def _on_PairLoaded(self, ev: PairLoaded) -> None:
+        sc = self.server.scene
+        tgt = np.asarray(ev.tgt_xyz, np.float32)
+        self._scale = float(np.linalg.norm(np.ptp(tgt, axis=0))) if len(tgt) else 1.0
+        size = 1.2 * point_spacing(tgt)
+        for side, xyz, rgb, seed in (("tgt", ev.tgt_xyz, ev.tgt_rgb, 1), ("src", ev.src_xyz, ev.src_rgb, 0)):
+            idx = downsample_idx(len(xyz), self.max_points, seed)
+            x = np.asarray(xyz if idx is None else xyz[idx], np.float32)
+            c = to_u8(rgb if idx is None else rgb[idx])
+            h = sc.add_point_cloud(f"/{side}/cloud", x, c, point_size=size, point_shape="rounded",
+                                   precision="float32")
+            self._put(f"{side}_cloud", h, f"{side}_cloud")
+        if len(tgt):
+            c = tgt.mean(axis=0)
+            self.server.initial_camera.look_at = tuple(float(v) for v in c)
+            self.server.initial_camera.position = tuple(float(v) for v in c + np.array([0, -0.6, -1.2]) * self._scale)
+            self.server.initial_camera.up = (0.0, -1.0, 0.0)
+        self.status = "running"
+        self._md_status.content = (f"**{ev.name}**: {len(ev.src_xyz):,} source / {len(ev.tgt_xyz):,} target points"
+                                   + (" (ground truth known)" if ev.T_gt is not None else ""))
+        self._add_step(Step("input (as given)", np.eye(4)))
+
+    def _on_SuperpointGaussians(self, ev: SuperpointGaussians) -> None:
+        means = np.asarray(ev.means, np.float32)
+        self._sp[ev.side] = means
+        if not len(means):
+            return
+        op = np.clip(np.asarray(ev.opacity, np.float32).reshape(-1, 1), 0, 1) * 0.8
+        h = self.server.scene.add_gaussian_splats(f"/{ev.side}/gaussians", centers=means,
+                                                  covariances=np.asarray(ev.covariances, np.float32),
+                                                  rgbs=np.clip(np.asarray(ev.rgb, np.float32), 0, 1), opacities=op)
+        self._put(f"{ev.side}_gaussians", h, f"{ev.side}_gaussians")
+
+    def _on_Correspondences(self, ev: Correspondences) -> None:
+        self._corr[ev.kind] = ev
+        self._draw_matches(ev.kind)
+
+    def _on_Attention(self, ev: Attention) -> None:
+        self._attention = ev
+        n = len(ev.query_idx)
+        self.query.max = max(n - 1, 0)
+        what = "descriptor similarity (training-free matcher)" if ev.kind == "descriptor" else f"{ev.kind} attention"
+        self._md_att.content = f"{what}, top-{ev.key_idx.shape[1] if ev.key_idx.ndim == 2 else 0} of {n} queries"
+        if int(self.query.value) < 0 and n:
+            best = self._corr.get("superpoint")
+            self.query.value = int(best.src_idx[int(np.argmax(best.scores))]) if best is not None and len(best.src_idx) else 0
+        self._draw_attention()
+
+    def _on_CoarsePose(self, ev: CoarsePose) -> None:
+        label = {"gaussian": "coarse (Gaussian registration, eq. 6-9)"}.get(ev.method, f"coarse ({ev.method})")
+        self._add_step(Step(f"{label}: {ev.n_inliers} inliers", np.asarray(ev.T, np.float64)))
+
+    def _on_RenderViews(self, ev: RenderViews) -> None:
+        self._views = ev
+        fy = float(ev.Ks[0][1, 1])
+        fov = 2.0 * np.arctan(0.5 * ev.height / fy)
+        for name, V in zip(ev.names, ev.viewmats, strict=True):
+            c2w = np.linalg.inv(np.asarray(V, np.float64))
+            h = self.server.scene.add_camera_frustum(f"/cameras/{name}", fov=float(fov),
+                                                     aspect=ev.width / ev.height, scale=0.08 * self._scale,
+                                                     color=(250, 160, 20), wxyz=wxyz_from_R(c2w[:3, :3]),
+                                                     position=c2w[:3, 3])
+            self._put(f"camera_{name}", h, "cameras")
+
+    def _on_RefineStep(self, ev: RefineStep) -> None:
+        renders = None
+        if ev.renders:
+            renders = {v: (to_u8(a), to_u8(b)) for v, (a, b) in ev.renders.items()
+                       if isinstance(a, np.ndarray) and isinstance(b, np.ndarray)}
+        self._add_step(Step(f"fine iteration {ev.iteration}", np.asarray(ev.T, np.float64), int(ev.iteration),
+                            renders or None, _finite(ev.loss_total)))
+        self._losses.append((int(ev.iteration), _nan(ev.loss_total), _nan(ev.loss_photo), _nan(ev.loss_geo)))
+        a = np.asarray(self._losses, np.float64)
+        self.plot.data = tuple(a[:, i] for i in range(4))
+
+    def _on_Finished(self, ev: Finished) -> None:
+        res = ev.result
+        get = (lambda k, d=None: res.get(k, d)) if isinstance(res, dict) else (lambda k, d=None: getattr(res, k, d))
+        T = get("transform")
+        if T is not None and self.steps and not np.allclose(np.asarray(T, np.float64), self.steps[-1].T):
+            self._add_step(Step("final (best iterate)", np.asarray(T, np.float64), self.steps[-1].iteration))
+        ok = bool(get("success", False))
+        self.status = "done"
+        metrics = get("metrics") or {}
+        extra = ""
+        if metrics.get("rre_deg") is not None:
+            extra = f" RRE {metrics['rre_deg']:.3f} deg, RTE {100 * metrics.get('rte', float('nan')):.2f} cm."
+        self._md_status.content += f"\n\n**{'registered' if ok else 'not registered'}**: {get('reason', '')}.{extra}"
+
+    def _on_Failed(self, ev: Failed) -> None:
+        self.status = "failed"
+        self._md_status.content += f"\n\n**failed** ({ev.kind}): {ev.error}"
+
+    # -- steps ------------------------------------------------------------------------------------
+    def _add_step(self, step: Step) -> None:
+        self.steps.append(step)
+        n = len(self.steps)
+        if n >= 2:
+            self.slider.max = n - 1
+            self.slider.disabled = False
+        if self._follow:
+            self._show(n - 1, move_slider=True)
+
+    def _on_slider(self) -> None:
+        with self._lock:
+            k = int(self.slider.value)
+            if k == self.shown:
+                return
+            self._follow = k >= len(self.steps) - 1
+            self._show(k)
+
+    def _show(self, k: int, move_slider: bool = False) -> None:
+        k = int(np.clip(k, 0, len(self.steps) - 1))
+        step = self.steps[k]
+        self.shown = k
+        if move_slider and int(self.slider.value) != k:
+            self.slider.value = k
+        frame = self._handles["src_frame"]
+        frame.wxyz = wxyz_from_R(step.T[:3, :3])
+        frame.position = step.T[:3, 3]
+        loss = "" if step.loss_total is None else f", loss {step.loss_total:.5g}"
+        self._md_step.content = f"showing {k} / {len(self.steps) - 1}: **{step.label}**{loss}"
+        for kind in self._corr:
+            self._draw_matches(kind)
+        self._draw_attention()
+        self._show_renders(step)
+
+    def _show_renders(self, step: Step) -> None:
+        renders = step.renders
+        if renders is None:  # a pre-fine step (or the final one): show the nearest fine step's renders
+            for s in reversed(self.steps[: self.shown + 1]):
+                if s.renders:
+                    renders = s.renders
+                    break
+        if not renders:
+            return
+        gui = self.server.gui
+        for name, (src, tgt) in sorted(renders.items()):
+            pane = np.concatenate([src, np.full((src.shape[0], 2, 3), 255, np.uint8), tgt], axis=1)
+            img = self._render_imgs.get(name)
+            if img is None:
+                with self._renders_folder:
+                    self._render_imgs[name] = gui.add_image(pane, label=f"{name}: source | target", format="png")
+            else:
+                img.image = pane
+            cam = self._handles.get(f"camera_{name}")
+            if cam is not None:
+                cam.image = src
+        self._md_renders.content = f"renders of step {self.shown} (source moved by that step's pose | target)"
+
+    # -- matches and attention --------------------------------------------------------------------
+    def _T(self) -> np.ndarray:
+        return self.steps[self.shown].T if 0 <= self.shown < len(self.steps) else np.eye(4)
+
+    def _draw_matches(self, kind: str) -> None:
+        ev = self._corr[kind]
+        if not len(ev.src_xyz):
+            return
+        T = self._T()
+        a = np.asarray(ev.src_xyz, np.float64) @ T[:3, :3].T + T[:3, 3]
+        seg = np.stack([a, np.asarray(ev.tgt_xyz, np.float64)], axis=1).astype(np.float32)
+        col = line_colors(ev.scores, ev.inlier_mask)
+        h = self.server.scene.add_line_segments(f"/matches/{kind}", seg, np.repeat(col[:, None], 2, axis=1),
+                                                thickness=2.0 if kind == "superpoint" else 1.0,
+                                                thickness_units="screen")
+        self._put(f"matches_{kind}", h, f"{kind}_matches")
+
+    def _draw_attention(self) -> None:
+        with self._lock:
+            att = self._attention
+            q = int(self.query.value)
+            if att is None or q < 0 or q >= len(att.query_idx) or "src" not in self._sp or "tgt" not in self._sp:
+                return
+            qs = self._sp[att.side if att.side in self._sp else "src"]
+            key_side = "tgt" if att.kind in ("cross", "descriptor") or att.side == "src" else "src"
+            ks = self._sp[key_side]
+            keys = np.asarray(att.key_idx[q], np.int64)
+            w = np.asarray(att.weights[q], np.float64)
+            ok = (keys >= 0) & (keys < len(ks))
+            keys, w = keys[ok], w[ok]
+            T = self._T()
+            p = qs[int(att.query_idx[q])].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+            kx = ks[keys].astype(np.float64)
+            if key_side == "src":
+                kx = kx @ T[:3, :3].T + T[:3, 3]
+            u = (w - w.min()) / (np.ptp(w) + 1e-12) if len(w) else w
+            col = np.stack([255 * np.ones_like(u), 200 * (1 - u), 40 * np.ones_like(u)], axis=1).astype(np.uint8)
+            seg = np.stack([np.repeat(p[None], len(kx), 0), kx], axis=1).astype(np.float32)
+            sc = self.server.scene
+            self._put("att_lines", sc.add_line_segments("/attention/lines", seg, np.repeat(col[:, None], 2, 1),
+                                                        thickness=3.0, thickness_units="screen"), "attention")
+            pts = np.concatenate([p[None], kx]).astype(np.float32)
+            pc = np.concatenate([np.array([[30, 120, 255]], np.uint8), col])
+            self._put("att_keys", sc.add_point_cloud("/attention/keys", pts, pc, point_size=0.02 * self._scale,
+                                                     point_shape="circle", precision="float32"), "attention")
+            top = ", ".join(f"{int(k)} ({x:.3f})" for k, x in list(zip(keys, w, strict=True))[:5])
+            self._md_att.content = (f"superpoint {q} -> {key_side} superpoints {top}"
+                                    + (" ..." if len(keys) > 5 else ""))
+
+    def _start_pick(self, client) -> None:
+        if client is None:
+            return
+
+        @client.scene.on_pointer_event(event_type="click")
+        def _(ev) -> None:
+            client.scene.remove_pointer_callback()
+            if ev.ray_origin is None or ev.ray_direction is None:
+                return
+            with self._lock:
+                sp = self._sp.get("src")
+                if sp is None or not len(sp):
+                    return
+                T = self._T()
+                x = sp.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+                o, d = np.asarray(ev.ray_origin, np.float64), np.asarray(ev.ray_direction, np.float64)
+                d /= max(np.linalg.norm(d), 1e-12)
+                v = x - o
+                dist = np.linalg.norm(v - (v @ d)[:, None] * d[None], axis=1)  # distance to the ray
+                self.query.value = int(np.argmin(dist))
+            self._draw_attention()
+
+    # -- API --------------------------------------------------------------------------------------
+    def select(self, k: int) -> None:
+        """Show step ``k`` (what moving the slider does)."""
+        with self._lock:
+            self._follow = k >= len(self.steps) - 1
+            self._show(k, move_slider=True)
+
+    def state(self) -> dict[str, Any]:
+        with self._lock:
+            step = self.steps[self.shown] if 0 <= self.shown < len(self.steps) else None
+            return {"job_id": self.job_id, "port": self.port, "status": self.status, "n_events": self.n_events,
+                    "first_event_at": self.first_event_at, "n_steps": len(self.steps), "shown": self.shown,
+                    "shown_label": step.label if step else None,
+                    "src_pose": step.T.tolist() if step else None,
+                    "steps": [s.label for s in self.steps], "clients": len(self.server.get_clients())}
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self.server.stop()
+        except Exception:
+            log.exception("viser server of job %s did not stop cleanly", self.job_id)
+
+
+def _nan(v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+    return f
+
+
+def _finite(v: Any) -> float | None:
+    f = _nan(v)
+    return f if np.isfinite(f) else None
+
+
+class SceneManager:
+    """The viser scenes of the jobs: at most ``keep`` scenes of finished jobs stay open (oldest closed
+    first, releasing their memory and port); scenes of running jobs are never closed under them.
+
+    ``replay(job_id)`` gives a job's scene, rebuilding it from ``events(job_id)`` (the stored JSON
+    records) when it is not open (evicted, or from before a restart)."""
+
+    def __init__(self, host: str = "127.0.0.1", keep: int = 4,
+                 events: Callable[[str], Iterable[dict[str, Any]]] | None = None,
+                 load_renders: Callable[[str, dict[str, Any]], dict | None] | None = None) -> None:
+        self.host = host
+        self.keep = int(keep)
+        self._events = events
+        self._load_renders = load_renders
+        self._lock = threading.Lock()
+        self._scenes: OrderedDict[str, JobScene] = OrderedDict()
+        self._active: set[str] = set()
+
+    def create(self, job_id: str) -> JobScene:
+        """The scene for a job about to run: an empty one already opened for it (a page that asked while
+        the job was queued keeps its URL), else a fresh one (replacing an old one of that id)."""
+        with self._lock:
+            old = self._scenes.get(job_id)
+            if old is not None and old.n_events == 0 and not old._closed:
+                self._active.add(job_id)
+                return old
+        scene = JobScene(job_id, host=self.host)
+        with self._lock:
+            old = self._scenes.pop(job_id, None)
+            self._scenes[job_id] = scene
+            self._active.add(job_id)
+        if old is not None:
+            old.close()
+        return scene
+
+    def finished(self, job_id: str) -> None:
+        with self._lock:
+            self._active.discard(job_id)
+        self._evict()
+
+    def get(self, job_id: str) -> JobScene | None:
+        with self._lock:
+            scene = self._scenes.get(job_id)
+            if scene is not None:
+                self._scenes.move_to_end(job_id)
+            return scene
+
+    def replay(self, job_id: str) -> JobScene:
+        scene = self.get(job_id)
+        if scene is not None:
+            return scene
+        if self._events is None:
+            raise KeyError(job_id)
+        from gegs.events import event_from_json
+
+        records = list(self._events(job_id))  # KeyError for an unknown job
+        scene = JobScene(job_id, host=self.host)
+        for rec in records:
+            data = dict(rec.get("data") or {})
+            if rec.get("type") == "RefineStep" and self._load_renders is not None:
+                data["renders"] = self._load_renders(job_id, data)
+            elif rec.get("type") == "RefineStep":
+                data["renders"] = None
+            try:
+                scene(event_from_json(data))
+            except Exception:  # a damaged line must not stop the rest of the replay
+                log.exception("job %s: could not replay event %s", job_id, rec.get("seq"))
+        with self._lock:
+            other = self._scenes.get(job_id)
+            if other is None:
+                self._scenes[job_id] = scene
+        if other is not None:  # someone else replayed it meanwhile
+            scene.close()
+            return other
+        self._evict()
+        return scene
+
+    def _evict(self) -> None:
+        closing = []
+        with self._lock:
+            idle = [j for j in self._scenes if j not in self._active]
+            while len(idle) > self.keep:
+                j = idle.pop(0)
+                closing.append(self._scenes.pop(j))
+        for s in closing:
+            s.close()
+
+    def close(self) -> None:
+        with self._lock:
+            scenes = list(self._scenes.values())
+            self._scenes.clear()
+        for s in scenes:
+            s.close()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._scenes)
