@@ -55,6 +55,10 @@ LAYERS = (("src_cloud", "source cloud", True), ("tgt_cloud", "target cloud", Tru
           ("attention", "attention", True), ("cameras", "virtual cameras", True))
 
 
+_SERIES = ({"label": "iteration"}, {"label": "total", "stroke": "#222", "width": 2},
+           {"label": "photo", "stroke": "#d62728", "width": 1}, {"label": "geo", "stroke": "#1f77b4", "width": 1})
+
+
 def wxyz_from_R(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> unit quaternion (w, x, y, z), viser's order."""
     from scipy.spatial.transform import Rotation
@@ -88,7 +92,7 @@ class JobScene:
         self.max_points = int(max_points)
         self.server = viser.ViserServer(host=host, port=0, label=f"GeGS job {job_id}", verbose=False)
         self.port = self.server.get_port()
-        self.server.gui.configure_theme(show_share_button=False, control_width="medium")
+        self.server.gui.configure_theme(show_share_button=False, control_width="small", control_layout="collapsible")
         self._lock = threading.RLock()
         self.first_event_at: float | None = None
         self.n_events = 0
@@ -116,15 +120,11 @@ class JobScene:
                                          hint="pose history: input, coarse, then each fine iteration")
             self._md_step = gui.add_markdown("showing: -")
         self.slider.on_update(lambda _: self._on_slider())
-        with gui.add_folder("Loss"):
-            import viser.uplot as uplot  # noqa: F401 (typed dicts; plain dicts work too)
-
-            self.plot = gui.add_uplot(
-                data=(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0)),
-                series=({"label": "iteration"}, {"label": "total", "stroke": "#222", "width": 2},
-                        {"label": "photo", "stroke": "#d62728"}, {"label": "geo", "stroke": "#1f77b4"}),
-                scales={"x": {"time": False, "auto": True}, "y": {"auto": True}}, aspect=1.6,
-                title="fine-stage loss")
+        self._loss_folder = gui.add_folder("Loss")
+        self.plot = None
+        self._plot_at = 0.0
+        with self._loss_folder:
+            self._md_loss = gui.add_markdown("the loss curve appears with the fine stage")
         with gui.add_folder("Layers"):
             self.layers = {}
             for key, label, on in LAYERS:
@@ -185,14 +185,26 @@ class JobScene:
                                    precision="float32")
             self._put(f"{side}_cloud", h, f"{side}_cloud")
         if len(tgt):
-            c = tgt.mean(axis=0)
-            self.server.initial_camera.look_at = tuple(float(v) for v in c)
-            self.server.initial_camera.position = tuple(float(v) for v in c + np.array([0, -0.6, -1.2]) * self._scale)
-            self.server.initial_camera.up = (0.0, -1.0, 0.0)
+            self._set_initial_camera(tgt)
         self.status = "running"
         self._md_status.content = (f"**{ev.name}**: {len(ev.src_xyz):,} source / {len(ev.tgt_xyz):,} target points"
                                    + (" (ground truth known)" if ev.T_gt is not None else ""))
         self._add_step(Step("input (as given)", np.eye(4)))
+
+    def _set_initial_camera(self, tgt: np.ndarray) -> None:
+        """Look at the target's centroid from where its scan was taken: a sensor-frame cloud (RGB-D,
+        3DMatch fragments, the synthetic scans) has its sensor at the origin, looking along +z with
+        -y up (OpenCV); a cloud far from its origin is looked at from outside instead."""
+        c = np.median(tgt, axis=0).astype(np.float64)
+        d = float(np.linalg.norm(c))
+        if 0.05 * self._scale < d < 2.0 * self._scale:
+            eye = c * -0.3  # a little behind the sensor, so the scan's edges are in view
+        else:
+            eye = c + np.array([0.0, -0.5, -1.0]) * self._scale
+        cam = self.server.initial_camera
+        cam.position = tuple(float(v) for v in eye)
+        cam.look_at = tuple(float(v) for v in c)
+        cam.up = (0.0, -1.0, 0.0)
 
     def _on_SuperpointGaussians(self, ev: SuperpointGaussians) -> None:
         means = np.asarray(ev.means, np.float32)
@@ -231,7 +243,7 @@ class JobScene:
         for name, V in zip(ev.names, ev.viewmats, strict=True):
             c2w = np.linalg.inv(np.asarray(V, np.float64))
             h = self.server.scene.add_camera_frustum(f"/cameras/{name}", fov=float(fov),
-                                                     aspect=ev.width / ev.height, scale=0.08 * self._scale,
+                                                     aspect=ev.width / ev.height, scale=0.03 * self._scale,
                                                      color=(250, 160, 20), wxyz=wxyz_from_R(c2w[:3, :3]),
                                                      position=c2w[:3, 3])
             self._put(f"camera_{name}", h, "cameras")
@@ -244,10 +256,31 @@ class JobScene:
         self._add_step(Step(f"fine iteration {ev.iteration}", np.asarray(ev.T, np.float64), int(ev.iteration),
                             renders or None, _finite(ev.loss_total)))
         self._losses.append((int(ev.iteration), _nan(ev.loss_total), _nan(ev.loss_photo), _nan(ev.loss_geo)))
+        self._update_plot()
+
+    def _update_plot(self, force: bool = False) -> None:
+        """Redraw the loss plot (x: fine iteration). Two viser 1.1.1 client quirks shape this: a uPlot
+        whose ``data`` is replaced while a browser is connected is not redrawn (so the plot is re-created,
+        at most every 0.5 s and once at the end), and a series holding NaN draws nothing (so only the
+        terms that were computed are plotted; the photometric one is off where the geometry is well
+        constrained, see FineConfig.photometric)."""
+        if not self._losses or (not force and time.monotonic() - self._plot_at < 0.5):
+            return
+        self._plot_at = time.monotonic()
         a = np.asarray(self._losses, np.float64)
-        self.plot.data = tuple(a[:, i] for i in range(4))
+        cols = [0] + [i for i in (1, 2, 3) if np.isfinite(a[:, i]).all()]
+        old = self.plot
+        with self._loss_folder:
+            self.plot = self.server.gui.add_uplot(
+                data=tuple(a[:, i] for i in cols), series=tuple(_SERIES[i] for i in cols),
+                scales={"x": {"time": False}}, aspect=1.6, title="fine-stage loss",
+                order=old.order if old is not None else None)
+        if old is not None:
+            old.remove()
+        self._md_loss.content = f"{len(a)} iterations; last total loss {a[-1, 1]:.5g}"
 
     def _on_Finished(self, ev: Finished) -> None:
+        self._update_plot(force=True)
         res = ev.result
         get = (lambda k, d=None: res.get(k, d)) if isinstance(res, dict) else (lambda k, d=None: getattr(res, k, d))
         T = get("transform")
@@ -258,10 +291,12 @@ class JobScene:
         metrics = get("metrics") or {}
         extra = ""
         if metrics.get("rre_deg") is not None:
-            extra = f" RRE {metrics['rre_deg']:.3f} deg, RTE {100 * metrics.get('rte', float('nan')):.2f} cm."
+            rte = metrics.get("rte_m")
+            extra = f" RRE {metrics['rre_deg']:.3f} deg" + (f", RTE {100 * rte:.2f} cm." if rte is not None else ".")
         self._md_status.content += f"\n\n**{'registered' if ok else 'not registered'}**: {get('reason', '')}.{extra}"
 
     def _on_Failed(self, ev: Failed) -> None:
+        self._update_plot(force=True)
         self.status = "failed"
         self._md_status.content += f"\n\n**failed** ({ev.kind}): {ev.error}"
 

@@ -13,10 +13,18 @@ TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 DEV=0
 [ "${1:-}" = "--dev" ] && DEV=1
 
-# System libraries: Open3D's wheel links libusb-1.0 and libgomp.
+# System libraries: Open3D's wheel links libusb-1.0 and libgomp. The browser test (--dev) drives
+# Debian's Chromium through Playwright's Python package (never `playwright install`).
 need=()
 ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0" || need+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q "libgomp.so.1" || need+=(libgomp1)
+if [ "$DEV" = 1 ] && [ ! -x /usr/bin/chromium ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    need+=(chromium)
+  else
+    echo "setup: note: /usr/bin/chromium is missing; the browser test needs it (apt-get install chromium)" >&2
+  fi
+fi
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing system packages: ${need[*]}"

@@ -206,3 +206,102 @@ def test_fine_iterations_and_cancel(server):
     body = it.json()
     assert np.asarray(body["pose"]).shape == (4, 4) and "total" in body["losses"]
     assert httpx.get(f"{server}/api/jobs/{jid}/iterations/{body['n_iterations'] + 1}").status_code == 404
+
+
+def _rerun_exe() -> str:
+    from app.rerun_viewer import rerun_binary
+
+    exe = rerun_binary()
+    assert exe, "the rerun CLI ships with rerun-sdk"
+    return exe
+
+
+def test_fine_job_artifacts(server, tmp_path):
+    """A full job (fine stage, renders): every refinement step streamed, renders as PNG, a complete
+    .rrd that rerun verifies, the result JSON and the viser scene with the whole pose history."""
+    import subprocess
+
+    from PIL import Image
+
+    jid = httpx.post(server + "/api/jobs", json={"pair_id": "demo"}, timeout=60).json()["id"]
+    events = sse_events(server, jid)
+    job = wait_done(server, jid)
+    assert job["status"] == "done", job
+    n_it = len(job["result"]["iterations"])
+    steps = [json.loads(e["data"]) for e in events if e["event"] == "RefineStep"]
+    assert n_it >= 2 and [s["iteration"] for s in steps] == list(range(1, n_it + 1))
+    views = [json.loads(e["data"]) for e in events if e["event"] == "RenderViews"]
+    assert len(views) == 1 and len(views[0]["names"]) >= 1
+    # large arrays travel packed (base64 float32), and unpack to the cloud's shape
+    pl = json.loads(events[0]["data"])
+    from gegs.events import unpack_array
+
+    assert unpack_array(pl["src_xyz"]).shape[1] == 3
+
+    it = httpx.get(f"{server}/api/jobs/{jid}/iterations/{n_it}").json()
+    assert set(it["renders"]) == set(views[0]["names"])
+    r = httpx.get(server + it["renders"]["view0"]["src"])
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = np.asarray(Image.open(io.BytesIO(r.content)))
+    assert img.shape == (views[0]["height"], views[0]["width"], 3) and img.std() > 0
+    assert httpx.get(f"{server}/api/jobs/{jid}/renders/..%2Fjob.json").status_code == 404
+    assert httpx.get(f"{server}/api/jobs/{jid}/renders/0001_view0_xxx.png").status_code == 404
+
+    r = httpx.get(f"{server}/api/jobs/{jid}/recording.rrd")
+    assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "*"
+    rrd = tmp_path / "job.rrd"
+    rrd.write_bytes(r.content)
+    out = subprocess.run([_rerun_exe(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+
+    res = httpx.get(f"{server}/api/jobs/{jid}/result.json")
+    assert res.status_code == 200 and np.allclose(res.json()["transform"], job["result"]["transform"])
+
+    sc = httpx.get(f"{server}/api/jobs/{jid}/scene", timeout=60).json()
+    assert sc["status"] == "done" and sc["n_steps"] >= 3 + n_it and sc["shown"] == sc["n_steps"] - 1
+    assert sc["steps"][0].startswith("input") and np.allclose(sc["src_pose"], job["result"]["transform"])
+    page = httpx.get(sc["url"])  # the viser client is served by the job's own server
+    assert page.status_code == 200 and "<html" in page.text.lower()
+    r = httpx.post(f"{server}/api/jobs/{jid}/scene/step", json={"step": 1})
+    assert r.status_code == 200 and r.json()["shown"] == 1 and r.json()["shown_label"].startswith("coarse")
+    assert httpx.post(f"{server}/api/jobs/{jid}/scene/step", json={"step": 999}).status_code == 422
+
+    again = httpx.post(f"{server}/api/jobs/{jid}/rerun")
+    assert again.status_code == 201 and again.json()["id"] != jid
+    assert wait_done(server, again.json()["id"])["status"] == "done"
+
+
+def test_two_concurrent_jobs_and_queued_recording(server):
+    ids = [httpx.post(server + "/api/jobs", json={"pair_id": "demo"}, timeout=60).json()["id"] for _ in range(3)]
+    r = httpx.get(f"{server}/api/jobs/{ids[2]}/recording.rrd")  # two workers busy: the third is queued
+    assert r.status_code == 409 and "complete when it ends" in r.json()["error"]
+    jobs = [wait_done(server, i, timeout=240) for i in ids]
+    assert [j["status"] for j in jobs] == ["done"] * 3, [j.get("error") for j in jobs]
+    a, b = jobs[0], jobs[1]
+    assert a["started"] < b["finished"] and b["started"] < a["finished"]  # they ran at the same time
+    for j in jobs:
+        assert httpx.get(f"{server}/api/jobs/{j['id']}/recording.rrd").status_code == 200
+
+
+def test_live_rerun_viewer(server):
+    v = httpx.get(server + "/api/viewer").json()
+    assert v["rerun"] is not None, v
+    web = v["rerun"]["web_url"]
+    assert web.startswith("http://127.0.0.1:") and "rerun%2Bhttp" in web
+    assert httpx.get(f"http://127.0.0.1:{v['rerun']['web_port']}/", timeout=10).status_code == 200
+
+
+def test_scene_survives_restart(tmp_path):
+    """A finished job's scene is rebuilt from its stored events (renders from the PNGs) after a restart."""
+    home = tmp_path / "home"
+    env = {"GEGS_RERUN_VIEWER": "0"}
+    with running_app(home, env=env) as base:
+        jid = httpx.post(base + "/api/jobs", json={"pair_id": "demo"}, timeout=60).json()["id"]
+        assert wait_done(base, jid)["status"] == "done"
+        before = httpx.get(f"{base}/api/jobs/{jid}/scene", timeout=60).json()
+        assert httpx.get(base + "/api/viewer").json()["rerun"] is None
+    with running_app(home, env=env) as base:
+        after = httpx.get(f"{base}/api/jobs/{jid}/scene", timeout=60).json()
+        assert after["steps"] == before["steps"] and after["status"] == "done"
+        assert np.allclose(after["src_pose"], before["src_pose"])
+        assert httpx.get(f"{base}/api/jobs/{jid}/recording.rrd").status_code == 200

@@ -1,0 +1,266 @@
+// The GeGS debugger page: pairs, uploads, jobs (live over SSE), the job's viser scene, loss chart, links.
+// Plain JS, no build step. Talks only to the JSON API under /api (see /docs).
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const state = { job: null, source: null, losses: [], selectedIter: null, viewer: null, jobsTimer: null };
+
+async function api(path, opts = {}) {
+  const r = await fetch(path, opts);
+  let body = null;
+  try { body = await r.json(); } catch (_) { /* not JSON */ }
+  if (!r.ok) {
+    const msg = body && body.error ? body.error : `${r.status} ${r.statusText}`;
+    throw new Error(msg);
+  }
+  return body;
+}
+
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v;
+    else if (k.startsWith("on")) e.addEventListener(k.slice(2), v);
+    else e.setAttribute(k, v);
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+
+// -- pairs ------------------------------------------------------------------------------------------
+async function loadPairs() {
+  const tbody = $("#pairs tbody");
+  try {
+    const pairs = await api("/api/pairs");
+    tbody.replaceChildren(...pairs.map((p) => el("tr", { "data-pair": p.id },
+      el("td", { class: "name", title: p.id }, p.name || p.id),
+      el("td", {}, `${(p.n_src / 1000).toFixed(1)}k / ${(p.n_tgt / 1000).toFixed(1)}k`),
+      el("td", {}, p.has_gt ? "yes" : "-"),
+      el("td", {}, el("button", { class: "run", onclick: () => runPair(p.id) }, "run")))));
+  } catch (e) {
+    tbody.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "err" }, `could not list pairs: ${e.message}`)));
+  }
+}
+
+function runConfig() {
+  let cfg = {};
+  const text = $("#opt-config").value.trim();
+  if (text) cfg = JSON.parse(text); // a SyntaxError is shown to the user by runPair
+  if (!$("#opt-fine").checked) cfg.fine = Object.assign({}, cfg.fine, { enabled: false });
+  const coarse = $("#opt-coarse").value;
+  if (coarse) cfg.coarse = coarse;
+  return cfg;
+}
+
+async function runPair(pairId) {
+  const msg = $("#upload-msg");
+  try {
+    const job = await api("/api/jobs", { method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ pair_id: pairId, config: runConfig() }) });
+    await loadJobs();
+    openJob(job.id, true);
+  } catch (e) {
+    msg.className = "msg err";
+    msg.textContent = `run ${pairId}: ${e.message}`;
+  }
+}
+
+$("#upload").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const form = ev.target;
+  const msg = $("#upload-msg");
+  const fd = new FormData();
+  for (const name of ["src", "tgt", "pair"]) {
+    const f = form.elements[name].files[0];
+    if (f) fd.append(name, f, f.name);
+  }
+  if (form.elements.T_gt.value.trim()) fd.append("T_gt", form.elements.T_gt.value);
+  msg.className = "msg"; msg.textContent = "uploading...";
+  try {
+    const r = await api("/api/pairs", { method: "POST", body: fd });
+    msg.className = "msg ok"; msg.textContent = `added pair ${r.id}`;
+    form.reset();
+    await loadPairs();
+  } catch (e) {
+    msg.className = "msg err"; msg.textContent = e.message;
+  }
+});
+
+// -- jobs -------------------------------------------------------------------------------------------
+async function loadJobs() {
+  let jobs;
+  try { jobs = await api("/api/jobs"); } catch (_) { return; }
+  const ul = $("#jobs");
+  ul.replaceChildren(...jobs.slice(0, 50).map((j) => el("li", {
+    "data-job": j.id, class: state.job === j.id ? "selected" : "", onclick: () => openJob(j.id, true),
+    title: j.error || "" },
+  el("span", { class: `status ${j.status}` }, j.status), el("span", { class: "pair" }, j.pair_id),
+  el("code", {}, j.id))));
+  const cur = jobs.find((j) => j.id === state.job);
+  if (cur) showJobStatus(cur);
+}
+
+function showJobStatus(job) {
+  const st = $("#job-status");
+  st.textContent = job.status; st.className = `status ${job.status}`;
+  $("#job-error").textContent = job.error ? `${job.status}: ${job.error}` : "";
+  $("#job-cancel").disabled = !(job.status === "queued" || job.status === "running");
+  const final = ["done", "failed", "cancelled"].includes(job.status);
+  setLink("#link-rrd", final ? `/api/jobs/${job.id}/recording.rrd` : null);
+  setLink("#link-result", job.status === "done" ? `/api/jobs/${job.id}/result.json` : null);
+  const v = state.viewer;
+  setLink("#link-rerun-live", v ? v.web_url : null);
+  const rrdAbs = `${location.origin}/api/jobs/${job.id}/recording.rrd`;
+  setLink("#link-rerun-file", v && final ? v.file_viewer_prefix + encodeURIComponent(rrdAbs) : null);
+}
+
+function setLink(sel, href) {
+  const a = $(sel);
+  if (href) { a.href = href; a.removeAttribute("aria-disabled"); } else { a.removeAttribute("href"); a.setAttribute("aria-disabled", "true"); }
+}
+
+async function openJob(id, push) {
+  if (push) history.pushState({ job: id }, "", `/?job=${encodeURIComponent(id)}`);
+  if (state.source) { state.source.close(); state.source = null; }
+  state.job = id; state.losses = []; state.selectedIter = null;
+  $("#job-empty").hidden = true; $("#job").hidden = false;
+  $("#job-title").textContent = `job ${id}`;
+  $("#timeline").replaceChildren(); $("#result").textContent = ""; $("#job-progress").value = 0;
+  document.querySelectorAll("#jobs li").forEach((li) => li.classList.toggle("selected", li.dataset.job === id));
+  drawLoss();
+  let job;
+  try { job = await api(`/api/jobs/${id}`); } catch (e) {
+    $("#job-error").textContent = e.message; $("#scene").removeAttribute("src"); return;
+  }
+  $("#job-title").textContent = `job ${id}: ${job.pair_id}`;
+  showJobStatus(job);
+  try {
+    const sc = await api(`/api/jobs/${id}/scene`);
+    if (state.job !== id) return;
+    const url = `http://${location.hostname}:${sc.port}/`;
+    if ($("#scene").getAttribute("src") !== url) $("#scene").setAttribute("src", url);
+    $("#link-scene").href = url;
+  } catch (e) {
+    $("#job-error").textContent = `scene: ${e.message}`;
+  }
+  follow(id);
+}
+
+function follow(id) {
+  const src = new EventSource(`/api/jobs/${id}/events`);
+  state.source = src;
+  const types = ["PairLoaded", "SuperpointGaussians", "Correspondences", "Attention", "CoarsePose", "RenderViews",
+    "RefineStep", "Finished", "Failed"];
+  for (const t of types) {
+    src.addEventListener(t, (ev) => {
+      if (state.job !== id) return;
+      onEvent(t, JSON.parse(ev.data), Number(ev.lastEventId));
+      if (t === "Finished" || t === "Failed") { src.close(); loadJobs(); }
+    });
+  }
+}
+
+function onEvent(type, d, seq) {
+  const tl = $("#timeline");
+  const prog = $("#job-progress");
+  let text = type;
+  if (type === "PairLoaded") text = `pair ${d.name}: ${d.src_xyz.shape ? d.src_xyz.shape[0] : d.src_xyz.length} / ${d.tgt_xyz.shape ? d.tgt_xyz.shape[0] : d.tgt_xyz.length} points`;
+  else if (type === "SuperpointGaussians") text = `${d.side}: ${d.means.shape ? d.means.shape[0] : d.means.length} superpoint Gaussians`;
+  else if (type === "Correspondences") {
+    const n = d.src_idx.shape ? d.src_idx.shape[0] : d.src_idx.length;
+    const inl = Array.isArray(d.inlier_mask) ? ` (${d.inlier_mask.filter(Boolean).length} true inliers)` : "";
+    text = `${n} ${d.kind} matches${inl}`;
+  } else if (type === "CoarsePose") text = `coarse pose (${d.method}): ${d.n_inliers} inliers`;
+  else if (type === "RenderViews") text = `${d.names.length} virtual cameras`;
+  else if (type === "RefineStep") {
+    state.losses.push({ it: d.iteration, total: d.loss_total, photo: d.loss_photo, geo: d.loss_geo });
+    drawLoss();
+    prog.max = 1; prog.value = Math.min(1, 0.5 + state.losses.length / 60);
+    const last = tl.lastElementChild;
+    if (last && last.dataset.type === "RefineStep") { last.textContent = `fine iterations: ${state.losses.length}`; return; }
+    text = "fine iterations: 1";
+  } else if (type === "Finished") {
+    const r = d.result || {};
+    text = `finished: ${r.success ? "registered" : "not registered"} (${r.reason || ""})`;
+    prog.value = 1;
+    $("#result").textContent = JSON.stringify({ transform: r.transform, success: r.success, reason: r.reason,
+      metrics: r.metrics, timings: r.timings }, null, 1);
+  } else if (type === "Failed") { text = `failed (${d.kind}): ${d.error}`; prog.value = 1; }
+  if (type !== "RefineStep" && type !== "Finished" && type !== "Failed") prog.value = Math.max(prog.value, Math.min(0.5, (seq + 1) / 16));
+  tl.append(el("li", { "data-type": type }, text));
+}
+
+// -- loss chart (x: fine iteration, y: log loss) ------------------------------------------------------
+const SERIES = [["total", "#222"], ["photo", "#d62728"], ["geo", "#1f77b4"]];
+
+function drawLoss() {
+  const c = $("#loss"), g = c.getContext("2d");
+  const W = c.width, H = c.height, pad = 30;
+  g.clearRect(0, 0, W, H);
+  const L = state.losses;
+  $("#loss-legend").replaceChildren(...SERIES.map(([k, col]) => el("span", { style: `color:${col}` }, `- ${k}`)));
+  if (!L.length) { g.fillStyle = "#999"; g.fillText("no fine iterations yet", pad, H / 2); return; }
+  const vals = L.flatMap((p) => SERIES.map(([k]) => p[k])).filter((v) => v != null && v > 0 && isFinite(v));
+  const lo = Math.log10(Math.min(...vals)), hi = Math.log10(Math.max(...vals));
+  const span = hi - lo || 1;
+  const x0 = L[0].it, x1 = L[L.length - 1].it;
+  const X = (it) => pad + (W - 2 * pad) * (x1 > x0 ? (it - x0) / (x1 - x0) : 0.5);
+  const Y = (v) => H - pad - (H - 2 * pad) * ((Math.log10(v) - lo) / span);
+  g.strokeStyle = "#ccc"; g.strokeRect(pad, pad, W - 2 * pad, H - 2 * pad);
+  g.fillStyle = "#555"; g.font = "10px sans-serif";
+  g.fillText(`${Math.pow(10, hi).toPrecision(3)}`, 2, pad + 4); g.fillText(`${Math.pow(10, lo).toPrecision(3)}`, 2, H - pad);
+  g.fillText(`iteration ${x0}`, pad, H - 8); g.fillText(`${x1}`, W - pad - 10, H - 8);
+  for (const [k, col] of SERIES) {
+    g.strokeStyle = col; g.lineWidth = k === "total" ? 2 : 1; g.beginPath();
+    let started = false;
+    for (const p of L) {
+      const v = p[k];
+      if (v == null || !(v > 0)) continue;
+      if (!started) { g.moveTo(X(p.it), Y(v)); started = true; } else g.lineTo(X(p.it), Y(v));
+    }
+    g.stroke();
+  }
+  if (state.selectedIter != null) {
+    g.strokeStyle = "#f90"; g.beginPath(); g.moveTo(X(state.selectedIter), pad); g.lineTo(X(state.selectedIter), H - pad); g.stroke();
+  }
+}
+
+$("#loss").addEventListener("click", async (ev) => {
+  const L = state.losses;
+  if (!L.length || !state.job) return;
+  const c = ev.target, r = c.getBoundingClientRect(), pad = 30;
+  const fx = ((ev.clientX - r.left) * (c.width / r.width) - pad) / (c.width - 2 * pad);
+  const x0 = L[0].it, x1 = L[L.length - 1].it;
+  const it = Math.max(x0, Math.min(x1, Math.round(x0 + fx * (x1 - x0))));
+  state.selectedIter = it; drawLoss();
+  try {
+    const sc = await api(`/api/jobs/${state.job}/scene`);
+    const idx = sc.steps.findIndex((s) => s === `fine iteration ${it}`);
+    if (idx >= 0) await api(`/api/jobs/${state.job}/scene/step`, { method: "POST",
+      headers: { "Content-Type": "application/json" }, body: JSON.stringify({ step: idx }) });
+  } catch (e) { $("#job-error").textContent = `scene: ${e.message}`; }
+});
+
+$("#job-cancel").addEventListener("click", async () => {
+  if (!state.job) return;
+  try { showJobStatus(await api(`/api/jobs/${state.job}`, { method: "DELETE" })); } catch (e) { $("#job-error").textContent = e.message; }
+});
+$("#job-rerun").addEventListener("click", async () => {
+  if (!state.job) return;
+  try { const j = await api(`/api/jobs/${state.job}/rerun`, { method: "POST" }); await loadJobs(); openJob(j.id, true); } catch (e) { $("#job-error").textContent = e.message; }
+});
+
+window.addEventListener("popstate", () => {
+  const id = new URLSearchParams(location.search).get("job");
+  if (id) openJob(id, false);
+});
+
+async function init() {
+  try { const h = await api("/api/health"); $("#version").textContent = `v${h.version}`; } catch (_) { /* offline */ }
+  try { const v = await api("/api/viewer"); state.viewer = v.rerun; } catch (_) { state.viewer = null; }
+  await Promise.all([loadPairs(), loadJobs()]);
+  const id = new URLSearchParams(location.search).get("job");
+  if (id) openJob(id, false);
+  state.jobsTimer = setInterval(loadJobs, 1500);
+}
+init();

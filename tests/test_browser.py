@@ -1,0 +1,141 @@
+"""The page in a real browser: Debian's Chromium, headless, driven by Playwright (never `playwright install`).
+
+One job on the built-in demo pair, then ``/?job=ID``: the embedded viser scene must render (a non-blank
+WebGL canvas), and moving viser's own step slider must move the source cloud in the scene: the server
+reports the selected pose, and the pixels change with it (and come back when the slider does).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from conftest import running_app
+
+CHROMIUM = os.environ.get("GEGS_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+
+def _have_browser() -> str | None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "playwright (Python package) is not installed: bash scripts/setup.sh --dev"
+    if not (Path(CHROMIUM).is_file() or shutil.which(CHROMIUM)):
+        return f"{CHROMIUM} not found: apt-get install chromium (scripts/setup.sh --dev does it as root)"
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    why = _have_browser()
+    if why:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(why + " (CI=true: the browser test must run in CI)")
+        pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(str(tmp_path_factory.mktemp("chromium-profile")),
+                                                   executable_path=CHROMIUM, headless=True, args=ARGS,
+                                                   viewport={"width": 1400, "height": 900})
+        try:
+            yield ctx
+        finally:
+            ctx.close()
+
+
+@pytest.fixture(scope="module")
+def done_job(tmp_path_factory):
+    with running_app(tmp_path_factory.mktemp("home")) as base:
+        job = httpx.post(base + "/api/jobs", json={"pair_id": "demo"}, timeout=120).json()
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            st = httpx.get(f"{base}/api/jobs/{job['id']}").json()
+            if st["status"] in ("done", "failed", "cancelled"):
+                break
+            time.sleep(0.3)
+        assert st["status"] == "done", st
+        yield base, job["id"]
+
+
+def _pixels(locator) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(locator.screenshot())).convert("RGB"), np.float64)
+
+
+def _scene(base: str, job_id: str) -> dict:
+    return httpx.get(f"{base}/api/jobs/{job_id}/scene", timeout=60).json()
+
+
+def _wait(pred, timeout: float = 30.0, what: str = "condition"):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = pred()
+        if v is not None and v is not False:
+            return v
+        time.sleep(0.25)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def test_job_page_scene_and_iteration_slider(browser, done_job):
+    base, job_id = done_job
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{base}/?job={job_id}")
+    page.wait_for_selector("#job:not([hidden])", timeout=30_000)
+    assert job_id in page.inner_text("#job-title")
+    _wait(lambda: page.inner_text("#job-status") == "done", what="the page to show the job done")
+    # the SSE stream reached the page: the timeline lists the stages and the loss chart has points
+    _wait(lambda: "finished: registered" in page.inner_text("#timeline"), what="the Finished event on the page")
+    assert "coarse pose (lgr)" in page.inner_text("#timeline")
+    assert page.evaluate("state.losses.length") >= 2
+    assert page.get_attribute("#link-rrd", "href") == f"/api/jobs/{job_id}/recording.rrd"
+
+    frame = page.frame_locator("#scene")
+    canvas = frame.locator("canvas").first
+    canvas.wait_for(timeout=60_000)
+    sc = _wait(lambda: (s := _scene(base, job_id))["clients"] >= 1 and s, what="the viser client to connect")
+    n = sc["n_steps"]
+    assert n >= 4 and sc["shown"] == n - 1  # follows the last step
+
+    def left(img: np.ndarray) -> np.ndarray:  # the GUI panel floats on the right: compare the left part
+        return img[:, : int(img.shape[1] * 0.55)]
+
+    end = _wait(lambda: (a := _pixels(canvas)).std() > 5 and a, timeout=60, what="a non-blank WebGL canvas")
+    time.sleep(1.0)
+    end = left(_pixels(canvas))
+    assert end.std() > 5, f"blank scene (pixel std {end.std():.2f})"
+
+    slider = frame.locator("div[role=slider]").first
+    slider.focus()
+    slider.press("Home")
+    st = _wait(lambda: (s := _scene(base, job_id))["shown"] == 0 and s, what="the slider to select step 0")
+    assert st["shown_label"].startswith("input")
+    assert np.allclose(st["src_pose"], np.eye(4))
+    time.sleep(1.0)
+    home = left(_pixels(canvas))
+    moved = np.abs(home - end).mean()
+
+    slider.press("End")
+    st = _wait(lambda: (s := _scene(base, job_id))["shown"] == n - 1 and s, what="the slider to select the last step")
+    assert not np.allclose(st["src_pose"], np.eye(4))
+    time.sleep(1.0)
+    back = left(_pixels(canvas))
+    returned = np.abs(back - end).mean()
+    # the source cloud moved (input pose vs registered) and came back to the same picture
+    assert moved > 1.0, f"the scene did not change when the slider moved (mean |diff| {moved:.3f})"
+    assert returned < 0.5 * moved, f"End did not restore the final pose's picture ({returned:.3f} vs {moved:.3f})"
+    assert not errors, errors
+    page.close()

@@ -1,0 +1,84 @@
+"""The viser scene observer without a browser: what it holds after a run, stepping, attention, and the
+scene manager's memory policy (running scenes kept, old finished ones closed, evicted ones replayed)."""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import numpy as np
+import pytest
+
+from app.viser_scene import JobScene, SceneManager
+from gegs.config import RegistrationConfig
+from gegs.data.synthetic import SynthConfig, make_pair
+from gegs.pipeline import Pipeline
+
+
+@pytest.fixture(scope="module")
+def run_events():
+    pair = make_pair(SynthConfig(seed=3, overlap=0.6))
+    evs = []
+    cfg = RegistrationConfig.from_dict({"fine": {"record_renders": True, "iterations": [2, 2, 2, 2]}})
+    res = Pipeline(cfg, [evs.append]).run(pair)
+    assert res.success
+    return evs, res
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_scene_holds_the_run(run_events):
+    evs, res = run_events
+    sc = JobScene("a")
+    try:
+        for e in evs:
+            sc(e)
+        st = sc.state()
+        n_fine = sum(e.type == "RefineStep" for e in evs)
+        assert st["status"] == "done" and st["n_events"] == len(evs)
+        assert st["steps"][0].startswith("input") and st["steps"][1].startswith("coarse (lgr)")
+        assert sum(s.startswith("fine iteration") for s in st["steps"]) == n_fine
+        assert st["shown"] == st["n_steps"] - 1 and np.allclose(st["src_pose"], res.transform)
+        assert int(sc.slider.max) == st["n_steps"] - 1
+        sc.select(0)
+        assert np.allclose(sc.state()["src_pose"], np.eye(4)) and int(sc.slider.value) == 0
+        assert sc.plot is not None  # the loss plot was drawn
+        assert {"camera_view0", "src_cloud", "tgt_cloud", "matches_superpoint"} <= set(sc._handles)
+        # attention: a picked superpoint draws lines to its top-k keys
+        sc.query.value = 2
+        sc._draw_attention()
+        assert "superpoint 2 ->" in sc._md_att.content and "att_lines" in sc._handles
+        # toggling a layer hides its nodes
+        sc.layers["src_cloud"].value = False
+        sc._apply_visibility("src_cloud")
+        assert sc._handles["src_cloud"].visible is False
+    finally:
+        sc.close()
+    assert not _port_open(sc.port)
+
+
+def test_manager_keeps_running_and_recent(run_events):
+    evs, _ = run_events
+    records = [{"seq": i, "type": e.type, "data": e.to_json(pack_min=64)} for i, e in enumerate(evs)]
+    for r in records:
+        if r["type"] == "RefineStep":
+            r["data"]["renders"] = None
+    mgr = SceneManager(keep=1, events=lambda job_id: json.loads(json.dumps(records)))
+    try:
+        running = mgr.create("run")
+        a = mgr.replay("a")
+        b = mgr.replay("b")  # keep=1: "a" is closed, "run" is active and stays
+        assert mgr.get("a") is None and mgr.get("run") is running and mgr.get("b") is b
+        assert not _port_open(a.port) and _port_open(running.port)
+        assert b.state()["n_steps"] == a.state()["n_steps"] > 3
+        mgr.finished("run")  # now idle too: only the most recently used idle scene stays
+        assert len(mgr) == 1 and not _port_open(running.port)
+        # an empty scene (opened while its job was queued) is reused when the job starts: the page keeps its URL
+        empty = mgr.create("q")
+        assert mgr.create("q") is empty
+    finally:
+        mgr.close()
