@@ -1,4 +1,6 @@
-# CPU image of the GeGS app:  docker build -t gegs . && docker run -p 8000:8000 gegs
+# CPU image of the GeGS app:
+#   docker build -t gegs . && docker run -p 8000:8000 -p 9876:9876 -p 9090:9090 gegs
+# 8000: the page, the API and the viser scenes (relayed); 9876/9090: the live rerun viewer (gRPC / web).
 # (Same set-up as the README: Debian's libusb/libgomp for Open3D, a CPU torch, the package in editable mode.)
 FROM python:3.11-slim
 
@@ -19,5 +21,5 @@ COPY static ./static
 RUN pip install --no-cache-dir -e .
 
 ENV RERUN_ANALYTICS=0 GEGS_HOME=/data/gegs
-EXPOSE 8000
-CMD ["gegs-app", "--host", "0.0.0.0", "--port", "8000"]
+EXPOSE 8000 9876 9090
+CMD ["gegs-app", "--host", "0.0.0.0", "--port", "8000", "--rerun-grpc-port", "9876", "--rerun-web-port", "9090", "--demo"]

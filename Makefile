@@ -1,10 +1,13 @@
 # Two commands for a fresh machine (see README):
-#   make demo   set up .venv and run the main job on the built-in synthetic demo pair
+#   make demo   set up .venv, start the debugger on http://127.0.0.1:8000 and register the built-in
+#               synthetic demo pair in it (Ctrl-C stops it)
 #   make test   set up .venv with the test tools and run the test suite
 VENV ?= .venv
 export VENV
 
-.PHONY: setup setup-dev demo app test lint clean
+PORT ?= 8000
+
+.PHONY: setup setup-dev demo demo-cli app test lint clean
 
 setup:
 	@bash scripts/setup.sh
@@ -13,11 +16,14 @@ setup-dev:
 	@bash scripts/setup.sh --dev
 
 demo: setup
+	$(VENV)/bin/gegs-app --host 127.0.0.1 --port $(PORT) --demo
+
+demo-cli: setup
 	$(VENV)/bin/gegs synth --demo --out out/demo_pair.npz
 	$(VENV)/bin/gegs register out/demo_pair.npz --json out/demo_result.json
 
 app: setup
-	$(VENV)/bin/gegs-app --host 127.0.0.1 --port 8000
+	$(VENV)/bin/gegs-app --host 127.0.0.1 --port $(PORT)
 
 test: setup-dev
 	$(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)

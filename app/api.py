@@ -348,8 +348,13 @@ def _host(request: Request) -> str:
 
 
 def _scene_json(request: Request, scene) -> dict[str, Any]:
+    """The scene's state plus ``url`` (the viser client through the app's own port, see app.scene_proxy)
+    and ``direct_url`` (the job's viser server itself: loopback only)."""
     st = scene.state()
-    st["url"] = f"http://{_host(request)}:{st['port']}/"
+    base = str(request.base_url).rstrip("/")
+    ws = ("wss" if base.startswith("https") else "ws") + base[base.index(":"):]
+    st["url"] = f"{base}/api/jobs/{scene.job_id}/scene/view?websocket={ws}/api/jobs/{scene.job_id}/scene/ws"
+    st["direct_url"] = f"http://127.0.0.1:{st['port']}/"
     return st
 
 

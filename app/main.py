@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from app.api import UploadLimitMiddleware, router
 from app.jobs import Job, JobManager, JobStore
 from app.pairs import PairStore
 from app.rerun_viewer import RerunViewer
+from app.scene_proxy import router as scene_router
 from app.viser_scene import SceneManager
 from gegs.errors import GegsError
 from gegs.events import QueuedObserver
@@ -59,10 +61,14 @@ def _env_flag(name: str, default: bool) -> bool:
 
 def create_app(home: Path | None = None, data: Path | None = None, workers: int = 2,
                max_upload_mb: int = DEFAULT_MAX_UPLOAD_MB, host: str = "127.0.0.1",
-               rerun_viewer: bool | None = None, keep_scenes: int = 4) -> FastAPI:
-    """The app. ``host``: where the per-job viser servers and the live rerun viewer bind (the app's own
-    address). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
-    ``keep_scenes``: viser scenes of finished jobs kept open (older ones are closed, their memory freed)."""
+               rerun_viewer: bool | None = None, keep_scenes: int = 4, rerun_ports: tuple[int, int] = (0, 0),
+               demo_job: bool = False, announce: str | None = None) -> FastAPI:
+    """The app. ``host``: where the live rerun viewer binds (the app's own address; the per-job viser
+    servers always bind 127.0.0.1 and are reached through the app, see ``app.scene_proxy``). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
+    ``keep_scenes``: viser scenes of finished jobs kept open (older ones are closed, their memory freed).
+    ``rerun_ports``: (gRPC, web viewer) ports of the live viewer, 0 for free ones. ``demo_job``: queue a
+    job on the built-in demo pair at start-up. ``announce``: the app's base URL, printed when it is ready
+    (with the demo job's page)."""
     home = Path(home).expanduser() if home is not None else default_home()
     home.mkdir(parents=True, exist_ok=True)
     pairs = PairStore(home, data)
@@ -74,11 +80,11 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         from gegs.recording import RerunRecorder
 
         store = JobStore(home)
-        viewer = RerunViewer(host) if rerun_viewer else None
+        viewer = RerunViewer(host, grpc_port=rerun_ports[0], web_port=rerun_ports[1]) if rerun_viewer else None
         if viewer is not None and not viewer.start():
             app.state.viewer_error = viewer.error
             viewer = None
-        scenes = SceneManager(host=host, keep=keep_scenes, events=store.events, load_renders=store.load_renders)
+        scenes = SceneManager(host="127.0.0.1", keep=keep_scenes, events=store.events, load_renders=store.load_renders)
 
         def observers(job: Job) -> list:
             scene = scenes.create(job.id)
@@ -90,6 +96,18 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         app.state.viewer = viewer
         app.state.scenes = scenes
         app.state.manager = JobManager(store, pair_loader=pairs.get, workers=workers, observers_factory=observers)
+        lines = []
+        if demo_job:
+            from app.api import with_app_defaults
+
+            job = app.state.manager.submit("demo", with_app_defaults({}))
+            app.state.demo_job = job.id
+            if announce:
+                lines.append(f"  the demo pair is registering: {announce}/?job={job.id}")
+        if announce:
+            print(f"GeGS debugger ready: {announce}/", *lines, sep="\n", flush=True)
+            if viewer is not None:
+                print(f"  live rerun viewer: {viewer.web_url()}", flush=True)
         try:
             yield
         finally:
@@ -129,6 +147,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         return JSONResponse({"error": msg, "detail": [str(e) for e in errs][:10]}, status_code=422)
 
     app.include_router(router)
+    app.include_router(scene_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", response_class=HTMLResponse)
@@ -146,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="a folder of npz pairs to list beside the demo pair")
     p.add_argument("--home", help="where pairs and jobs are kept (default $GEGS_HOME or ~/.gegs)")
     p.add_argument("--workers", type=int, default=2, help="registrations run at once")
+    p.add_argument("--demo", action="store_true", help="register the built-in demo pair at start-up")
     p.add_argument("--no-rerun-viewer", action="store_true", help="do not start the live rerun web viewer")
+    p.add_argument("--rerun-grpc-port", type=int, default=0, help="live rerun viewer's gRPC port (default: a free one)")
+    p.add_argument("--rerun-web-port", type=int, default=0, help="live rerun web viewer's port (default: a free one)")
     p.add_argument("--max-upload-mb", type=float, default=None,
                    help=f"upload size cap (default $GEGS_MAX_UPLOAD_MB or {DEFAULT_MAX_UPLOAD_MB})")
     args = p.parse_args(argv)
@@ -155,8 +177,33 @@ def main(argv: list[str] | None = None) -> int:
     max_mb = args.max_upload_mb
     if max_mb is None:
         max_mb = float(os.environ.get("GEGS_MAX_UPLOAD_MB", DEFAULT_MAX_UPLOAD_MB))
-    app = create_app(home=Path(args.home) if args.home else None, data=Path(args.data) if args.data else None,
-                     workers=args.workers, max_upload_mb=max_mb, host=args.host,
-                     rerun_viewer=False if args.no_rerun_viewer else None)
+    problem = _port_problem(args.host, args.port)
+    if problem:
+        print(f"gegs-app: {problem}", file=sys.stderr)
+        return 2
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::", "") else args.host
+    try:
+        app = create_app(home=Path(args.home) if args.home else None, data=Path(args.data) if args.data else None,
+                         workers=args.workers, max_upload_mb=max_mb, host=args.host,
+                         rerun_viewer=False if args.no_rerun_viewer else None,
+                         rerun_ports=(args.rerun_grpc_port, args.rerun_web_port), demo_job=args.demo,
+                         announce=f"http://{shown}:{args.port}")
+    except (GegsError, OSError) as e:
+        print(f"gegs-app: {e}", file=sys.stderr)
+        return 2
     uvicorn.run(app, host=args.host, port=args.port, log_level="info")
     return 0
+
+
+def _port_problem(host: str, port: int) -> str | None:
+    """A one-line reason the app cannot listen on ``host:port`` (None if it can)."""
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, port))
+    except OSError as e:
+        why = "is already in use (another gegs-app?); pick another with --port" if e.errno == 98 else f"({e})"
+        return f"cannot listen on {host}:{port}: the port {why}"
+    return None

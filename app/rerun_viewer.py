@@ -51,16 +51,22 @@ class RerunViewer:
         self.error: str | None = None
 
     @property
+    def local_host(self) -> str:
+        """Where this machine reaches the viewer (loopback when bound to all interfaces)."""
+        return "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+
+    @property
     def grpc_uri(self) -> str:
-        return f"rerun+http://{self.host}:{self.grpc_port}/proxy"
+        """What the recordings (the SDK, in this process) connect to."""
+        return f"rerun+http://{self.local_host}:{self.grpc_port}/proxy"
 
     def web_url(self, host: str | None = None) -> str:
         """The viewer connected to the live stream (``host``: how the browser reaches this machine)."""
-        h = host or self.host
+        h = host or self.local_host
         return f"http://{h}:{self.web_port}/?url={quote(f'rerun+http://{h}:{self.grpc_port}/proxy', safe='')}"
 
     def file_url(self, rrd_url: str, host: str | None = None) -> str:
-        return f"http://{host or self.host}:{self.web_port}/?url={quote(rrd_url, safe='')}"
+        return f"http://{host or self.local_host}:{self.web_port}/?url={quote(rrd_url, safe='')}"
 
     @property
     def running(self) -> bool:
@@ -83,8 +89,8 @@ class RerunViewer:
                 self.error = f"rerun exited with status {self.proc.returncode}"
                 break
             try:
-                with socket.create_connection((self.host, self.web_port), timeout=0.5), \
-                        socket.create_connection((self.host, self.grpc_port), timeout=0.5):
+                with socket.create_connection((self.local_host, self.web_port), timeout=0.5), \
+                        socket.create_connection((self.local_host, self.grpc_port), timeout=0.5):
                     log.info("live rerun viewer at %s", self.web_url())
                     return True
             except OSError:

@@ -21,6 +21,8 @@ plot (x = fine iteration); layer toggles; attention picking (a number, or click 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import threading
 import time
@@ -59,6 +61,15 @@ _SERIES = ({"label": "iteration"}, {"label": "total", "stroke": "#222", "width":
            {"label": "photo", "stroke": "#d62728", "width": 1}, {"label": "geo", "stroke": "#1f77b4", "width": 1})
 
 
+_QUIET = threading.Lock()
+
+
+@contextlib.contextmanager
+def _quiet():
+    with _QUIET, contextlib.redirect_stdout(io.StringIO()):
+        yield
+
+
 def wxyz_from_R(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> unit quaternion (w, x, y, z), viser's order."""
     from scipy.spatial.transform import Rotation
@@ -90,7 +101,9 @@ class JobScene:
 
         self.job_id = job_id
         self.max_points = int(max_points)
-        self.server = viser.ViserServer(host=host, port=0, label=f"GeGS job {job_id}", verbose=False)
+        with _quiet():  # viser prints a banner per server (verbose=False does not stop it); the app logs the port
+            self.server = viser.ViserServer(host=host, port=0, label=f"GeGS job {job_id}", verbose=False)
+        log.info("job %s: viser scene on %s:%d", job_id, host, self.server.get_port())
         self.port = self.server.get_port()
         self.server.gui.configure_theme(show_share_button=False, control_width="small", control_layout="collapsible")
         self._lock = threading.RLock()

@@ -137,7 +137,9 @@ async function openJob(id, push) {
   try {
     const sc = await api(`/api/jobs/${id}/scene`);
     if (state.job !== id) return;
-    const url = `http://${location.hostname}:${sc.port}/`;
+    // through the app's own port (a WebSocket relay to the job's viser server): works over one tunnel
+    const ws = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/jobs/${id}/scene/ws`;
+    const url = `/api/jobs/${id}/scene/view?websocket=${ws}`;
     if ($("#scene").getAttribute("src") !== url) $("#scene").setAttribute("src", url);
     $("#link-scene").href = url;
   } catch (e) {

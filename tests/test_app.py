@@ -18,3 +18,40 @@ def test_health_and_page(server):
     assert page.status_code == 200 and "GeGS" in page.text
     assert httpx.get(server + "/docs").status_code == 200
     assert httpx.get(server + "/api/nope").status_code == 404
+    for asset in ("/static/app.js", "/static/app.css"):
+        assert httpx.get(server + asset).status_code == 200
+
+
+def test_demo_flag_and_busy_port(tmp_path):
+    """`gegs-app --demo` (what `make demo` runs) announces the page of a demo job that then finishes;
+    a second app on the same port exits 2 with one line saying so (no traceback)."""
+    import os
+    import re
+    import subprocess
+    import sys
+    import time
+
+    from conftest import free_port
+
+    port = free_port()
+    cmd = [sys.executable, "-c", "import sys; from app.main import main; sys.exit(main())", "--port", str(port), "--home",
+           str(tmp_path / "h"), "--demo", "--no-rerun-viewer"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        lines = [proc.stdout.readline() for _ in range(2)]
+        assert lines[0].strip() == f"GeGS debugger ready: http://127.0.0.1:{port}/", lines
+        m = re.search(r"\?job=([0-9a-f]+)", lines[1])
+        assert m, lines
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            job = httpx.get(f"http://127.0.0.1:{port}/api/jobs/{m.group(1)}").json()
+            if job["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.3)
+        assert job["status"] == "done" and job["pair_id"] == "demo", job
+        busy = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        assert busy.returncode == 2 and "already in use" in busy.stderr and "Traceback" not in busy.stderr
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -139,3 +139,56 @@ def test_job_page_scene_and_iteration_slider(browser, done_job):
     assert returned < 0.5 * moved, f"End did not restore the final pose's picture ({returned:.3f} vs {moved:.3f})"
     assert not errors, errors
     page.close()
+
+
+def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
+    """The user's path without the API: upload two clouds with the form, run the new pair from the list
+    (fine stage off in the run options), watch the job finish; then the recording opens in the rerun
+    web viewer's origin (the .rrd is fetchable from there: CORS)."""
+    from gegs.data.synthetic import demo_pair
+    from gegs.io import write_cloud
+    from gegs.types import PointCloud
+
+    base, job_id = done_job
+    pair = demo_pair()
+    for name, c in (("s.ply", pair.src), ("t.pcd", pair.tgt)):
+        write_cloud(tmp_path / name, PointCloud(c.xyz[::6].copy(), c.rgb[::6].copy(), c.name))
+    page = browser.new_page()
+    page.goto(base + "/")
+    page.set_input_files("input[name=src]", str(tmp_path / "s.ply"))
+    page.set_input_files("input[name=tgt]", str(tmp_path / "t.pcd"))
+    page.click("#upload button[type=submit]")
+    page.wait_for_selector("#upload-msg.ok", timeout=60_000)
+    pair_id = page.inner_text("#upload-msg").split()[-1]
+    row = page.locator(f"tr[data-pair='{pair_id}']")
+    row.wait_for(timeout=30_000)
+    assert "s / t" in row.inner_text()
+    # a bad upload shows the server's message and keeps the form usable
+    (tmp_path / "bad.ply").write_bytes(b"ply\nnot really\n")
+    page.set_input_files("input[name=src]", str(tmp_path / "bad.ply"))
+    page.set_input_files("input[name=tgt]", str(tmp_path / "t.pcd"))
+    page.click("#upload button[type=submit]")
+    page.wait_for_selector("#upload-msg.err", timeout=60_000)
+    assert "upload 'src' (bad.ply)" in page.inner_text("#upload-msg")
+
+    page.click("#run-options summary")
+    page.uncheck("#opt-fine")
+    row.locator("button.run").click()
+    page.wait_for_url("**/?job=*", timeout=30_000)
+    new_job = page.url.split("job=")[1]
+    assert new_job != job_id
+    _wait(lambda: page.inner_text("#job-status") in ("done", "failed"), timeout=120, what="the uploaded job to end")
+    assert page.inner_text("#job-status") == "done", page.inner_text("#job-error")
+    job = httpx.get(f"{base}/api/jobs/{new_job}").json()
+    assert job["config"]["fine"]["enabled"] is False and job["pair_id"] == pair_id
+    assert page.locator(f"#jobs li[data-job='{new_job}']").count() == 1
+
+    href = page.get_attribute("#link-rerun-file", "href")
+    assert href and "recording.rrd" in href
+    viewer = browser.new_page()
+    viewer.goto(href)
+    rrd = f"{base}/api/jobs/{new_job}/recording.rrd"
+    status = viewer.evaluate("async (u) => (await fetch(u)).status", rrd)
+    assert status == 200
+    viewer.close()
+    page.close()
