@@ -44,6 +44,7 @@ class RerunViewer:
     def __init__(self, host: str = "127.0.0.1", grpc_port: int = 0, web_port: int = 0,
                  memory_limit: str = "1GiB") -> None:
         self.host = host
+        self._auto = (grpc_port == 0, web_port == 0)
         self.grpc_port = grpc_port or _free_port(host)
         self.web_port = web_port or _free_port(host)
         self.memory_limit = memory_limit
@@ -73,10 +74,21 @@ class RerunViewer:
         return self.proc is not None and self.proc.poll() is None
 
     def start(self, timeout: float = 15.0) -> bool:
+        """Start it; ports picked automatically are picked again (3 tries) if taken before rerun binds."""
+        for _ in range(3):
+            if self._start(timeout):
+                return True
+            if not (self.error or "").startswith("rerun exited") or not any(self._auto):
+                break
+            self.grpc_port = _free_port(self.host) if self._auto[0] else self.grpc_port
+            self.web_port = _free_port(self.host) if self._auto[1] else self.web_port
+        log.warning("live rerun viewer off: %s", self.error)
+        return False
+
+    def _start(self, timeout: float) -> bool:
         exe = rerun_binary()
         if exe is None:
             self.error = "the rerun CLI was not found (pip install rerun-sdk)"
-            log.warning("live rerun viewer off: %s", self.error)
             return False
         cmd = [exe, "--serve-web", "--bind", self.host, "--port", str(self.grpc_port),
                "--web-viewer-port", str(self.web_port), "--server-memory-limit", self.memory_limit]
@@ -97,7 +109,6 @@ class RerunViewer:
                 time.sleep(0.1)
         else:
             self.error = f"rerun did not open ports {self.grpc_port}/{self.web_port} in {timeout:g} s"
-        log.warning("live rerun viewer off: %s", self.error)
         self.stop()
         return False
 

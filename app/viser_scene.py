@@ -121,6 +121,7 @@ class JobScene:
         self._handles: dict[str, Any] = {}
         self._scale = 1.0
         self._closed = False
+        self.n_picks = 0
         self._build_gui()
         self._handles["src_frame"] = self.server.scene.add_frame("/src", show_axes=False)
 
@@ -439,6 +440,7 @@ class JobScene:
                 v = x - o
                 dist = np.linalg.norm(v - (v @ d)[:, None] * d[None], axis=1)  # distance to the ray
                 self.query.value = int(np.argmin(dist))
+                self.n_picks += 1
             self._draw_attention()
 
     # -- API --------------------------------------------------------------------------------------
@@ -455,7 +457,9 @@ class JobScene:
                     "first_event_at": self.first_event_at, "n_steps": len(self.steps), "shown": self.shown,
                     "shown_label": step.label if step else None,
                     "src_pose": step.T.tolist() if step else None,
-                    "steps": [s.label for s in self.steps], "clients": len(self.server.get_clients())}
+                    "steps": [s.label for s in self.steps], "clients": len(self.server.get_clients()),
+                    "attention_query": int(self.query.value), "attention_text": self._md_att.content,
+                    "picks": self.n_picks}
 
     def close(self) -> None:
         with self._lock:

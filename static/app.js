@@ -3,7 +3,8 @@
 "use strict";
 
 const $ = (sel) => document.querySelector(sel);
-const state = { job: null, source: null, losses: [], selectedIter: null, viewer: null, jobsTimer: null };
+const state = { job: null, source: null, losses: [], selectedIter: null, viewer: null, jobsTimer: null, pairs: {} };
+const pairName = (id) => (state.pairs[id] && state.pairs[id].name) || id;
 
 async function api(path, opts = {}) {
   const r = await fetch(path, opts);
@@ -32,6 +33,7 @@ async function loadPairs() {
   const tbody = $("#pairs tbody");
   try {
     const pairs = await api("/api/pairs");
+    state.pairs = Object.fromEntries(pairs.map((p) => [p.id, p]));
     tbody.replaceChildren(...pairs.map((p) => el("tr", { "data-pair": p.id },
       el("td", { class: "name", title: p.id }, p.name || p.id),
       el("td", {}, `${(p.n_src / 1000).toFixed(1)}k / ${(p.n_tgt / 1000).toFixed(1)}k`),
@@ -94,7 +96,7 @@ async function loadJobs() {
   ul.replaceChildren(...jobs.slice(0, 50).map((j) => el("li", {
     "data-job": j.id, class: state.job === j.id ? "selected" : "", onclick: () => openJob(j.id, true),
     title: j.error || "" },
-  el("span", { class: `status ${j.status}` }, j.status), el("span", { class: "pair" }, j.pair_id),
+  el("span", { class: `status ${j.status}` }, j.status), el("span", { class: "pair", title: j.pair_id }, pairName(j.pair_id)),
   el("code", {}, j.id))));
   const cur = jobs.find((j) => j.id === state.job);
   if (cur) showJobStatus(cur);
@@ -132,7 +134,7 @@ async function openJob(id, push) {
   try { job = await api(`/api/jobs/${id}`); } catch (e) {
     $("#job-error").textContent = e.message; $("#scene").removeAttribute("src"); return;
   }
-  $("#job-title").textContent = `job ${id}: ${job.pair_id}`;
+  $("#job-title").textContent = `job ${id}: ${pairName(job.pair_id)}`;
   showJobStatus(job);
   try {
     const sc = await api(`/api/jobs/${id}/scene`);

@@ -40,24 +40,36 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def running_app(home: Path, env: dict | None = None):
-    """``gegs-app`` (uvicorn) in a subprocess on a free loopback port; yields its base URL."""
+    """``gegs-app`` (uvicorn) in a subprocess on a free loopback port; yields its base URL.
+
+    A port picked free can be taken before the server binds it (by another server's viser or rerun
+    ports, which the OS also picks): then the server exits at once, and this tries another port."""
     import httpx
 
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
-                             "--home", str(home)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, **(env or {})))
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        try:
-            if httpx.get(base + "/api/health", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.2)
+    for _attempt in range(4):
+        port = free_port()
+        proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
+                                 "--home", str(home)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                env=dict(os.environ, **(env or {})))
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.time() + 60
+        up = False
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                if httpx.get(base + "/api/health", timeout=1).status_code == 200:
+                    up = True
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        if up:
+            break
+        if proc.poll() is None:
+            proc.kill()
+        out = proc.stdout.read().decode(errors="replace")
+        if "already in use" not in out:
+            pytest.fail("server did not come up: " + out[-2000:])
     else:
-        proc.kill()
-        pytest.fail("server did not come up: " + proc.stdout.read().decode(errors="replace")[-2000:])
+        pytest.fail("server did not come up: no free port after 4 tries")
     try:
         yield base
     finally:

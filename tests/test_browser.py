@@ -137,6 +137,20 @@ def test_job_page_scene_and_iteration_slider(browser, done_job):
     # the source cloud moved (input pose vs registered) and came back to the same picture
     assert moved > 1.0, f"the scene did not change when the slider moved (mean |diff| {moved:.3f})"
     assert returned < 0.5 * moved, f"End did not restore the final pose's picture ({returned:.3f} vs {moved:.3f})"
+
+    # attention picking: "pick in scene", then a click picks the source superpoint nearest to that ray
+    box = canvas.bounding_box()
+    picked = []
+    for fx, fy in ((0.25, 0.45), (0.4, 0.7)):
+        frame.get_by_role("button", name="pick in scene").click()
+        time.sleep(0.5)
+        before = _scene(base, job_id)["picks"]
+        page.mouse.click(box["x"] + fx * box["width"], box["y"] + fy * box["height"])
+        st = _wait(lambda b=before: (s := _scene(base, job_id))["picks"] > b and s, timeout=20,
+                   what="a click to pick a superpoint")
+        picked.append(st["attention_query"])
+        assert st["attention_text"].startswith(f"superpoint {st['attention_query']} ->")
+    assert picked[0] != picked[1], picked
     assert not errors, errors
     page.close()
 
