@@ -340,6 +340,10 @@ def job_recording(request: Request, job=Depends(existing_job)):
     path = request.app.state.jobs.dir(job.id) / "recording.rrd"
     if not path.is_file():
         raise HTTPException(404, f"job {job.id!r} has no recording (it ended before it started)", headers=cors)
+    # a job cut short by a server stop left its recording unflushed: still served (what it holds may
+    # show where it stopped), marked incomplete
+    cors["X-Recording-Complete"] = "false" if job.error == "interrupted" else "true"
+    cors["Access-Control-Expose-Headers"] = "X-Recording-Complete"
     return FileResponse(path, media_type="application/octet-stream", filename=f"gegs-{job.id}.rrd", headers=cors)
 
 

@@ -87,10 +87,21 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         scenes = SceneManager(host="127.0.0.1", keep=keep_scenes, events=store.events, load_renders=store.load_renders)
 
         def observers(job: Job) -> list:
-            scene = scenes.create(job.id)
-            rec = RerunRecorder(store.dir(job.id) / "recording.rrd", recording_id=job.id,
-                                grpc_uri=viewer.grpc_uri if viewer is not None and viewer.running else None)
-            return [_Closing(scene, lambda: scenes.finished(job.id)), _Closing(rec, rec.close)]
+            """The job's viewers. A viewer that cannot start is logged and left out: it must never
+            cost the user the registration itself."""
+            out = []
+            try:
+                scene = scenes.create(job.id)
+                out.append(_Closing(scene, lambda: scenes.finished(job.id)))
+            except Exception:
+                log.exception("job %s: no viser scene", job.id)
+            try:
+                rec = RerunRecorder(store.dir(job.id) / "recording.rrd", recording_id=job.id,
+                                    grpc_uri=viewer.grpc_uri if viewer is not None and viewer.running else None)
+                out.append(_Closing(rec, rec.close))
+            except Exception:
+                log.exception("job %s: no rerun recording", job.id)
+            return out
 
         app.state.jobs = store
         app.state.viewer = viewer

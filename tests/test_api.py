@@ -249,6 +249,7 @@ def test_fine_job_artifacts(server, tmp_path):
 
     r = httpx.get(f"{server}/api/jobs/{jid}/recording.rrd")
     assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "*"
+    assert r.headers["x-recording-complete"] == "true"
     rrd = tmp_path / "job.rrd"
     rrd.write_bytes(r.content)
     out = subprocess.run([_rerun_exe(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
