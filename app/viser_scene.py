@@ -115,7 +115,7 @@ class JobScene:
         self._follow = True
         self._losses: list[tuple[int, float, float, float]] = []
         self._corr: dict[str, Correspondences] = {}
-        self._attention: Attention | None = None
+        self._atts: dict[str, Attention] = {}  # dropdown label -> the latest event of that map
         self._sp: dict[str, np.ndarray] = {}  # side -> superpoint centers (own frame)
         self._views: RenderViews | None = None
         self._handles: dict[str, Any] = {}
@@ -146,8 +146,11 @@ class JobScene:
                 cb.on_update(lambda _, k=key: self._apply_visibility(k))
                 self.layers[key] = cb
         with gui.add_folder("Attention"):
-            self.query = gui.add_number("source superpoint", -1, min=-1, step=1,
-                                        hint="-1: none. Or click 'pick' then click near a source superpoint")
+            self.att_sel = gui.add_dropdown("map", ("none yet",), disabled=True,
+                                            hint="which attention (layer, kind, query side) to show")
+            self.att_sel.on_update(lambda _: self._draw_attention())
+            self.query = gui.add_number("query superpoint", -1, min=-1, step=1,
+                                        hint="-1: none. Or click 'pick' then click near a superpoint of the query side")
             self.query.on_update(lambda _: self._draw_attention())
             self.pick = gui.add_button("pick in scene")
             self.pick.on_click(lambda ev: self._start_pick(ev.client))
@@ -236,14 +239,21 @@ class JobScene:
         self._draw_matches(ev.kind)
 
     def _on_Attention(self, ev: Attention) -> None:
-        self._attention = ev
-        n = len(ev.query_idx)
-        self.query.max = max(n - 1, 0)
-        what = "descriptor similarity (training-free matcher)" if ev.kind == "descriptor" else f"{ev.kind} attention"
-        self._md_att.content = f"{what}, top-{ev.key_idx.shape[1] if ev.key_idx.ndim == 2 else 0} of {n} queries"
-        if int(self.query.value) < 0 and n:
+        """Keep one map per (kind, layer, side); the dropdown picks which one is drawn. The training-free
+        matcher sends one 'descriptor' map (similarity of a superpoint's descriptor to the other side's);
+        the learned network will send its self/cross attention layers through the same event."""
+        what = "descriptor similarity" if ev.kind == "descriptor" else f"{ev.kind} attention, layer {ev.layer}"
+        label = f"{what} ({ev.side} queries)"
+        first = not self._atts
+        self._atts[label] = ev
+        self.att_sel.options = tuple(self._atts)
+        self.att_sel.disabled = len(self._atts) < 2
+        if first:
+            self.att_sel.value = label
             best = self._corr.get("superpoint")
-            self.query.value = int(best.src_idx[int(np.argmax(best.scores))]) if best is not None and len(best.src_idx) else 0
+            if int(self.query.value) < 0 and len(ev.query_idx):
+                on_src = best is not None and len(best.src_idx) and ev.side == "src"
+                self.query.value = int(best.src_idx[int(np.argmax(best.scores))]) if on_src else int(ev.query_idx[0])
         self._draw_attention()
 
     def _on_CoarsePose(self, ev: CoarsePose) -> None:
@@ -388,24 +398,44 @@ class JobScene:
                                                 thickness_units="screen")
         self._put(f"matches_{kind}", h, f"{kind}_matches")
 
+    def _att(self) -> Attention | None:
+        return self._atts.get(str(self.att_sel.value))
+
+    @staticmethod
+    def _key_side(att: Attention) -> str:
+        """Self attention looks at its own side; cross attention and descriptor similarity at the other."""
+        other = "tgt" if att.side == "src" else "src"
+        return att.side if att.kind == "self" else other
+
+    def _world(self, side: str, x: np.ndarray) -> np.ndarray:
+        """Superpoint centers of ``side`` in the scene's world (target) frame at the shown step."""
+        x = np.asarray(x, np.float64)
+        if side != "src":
+            return x
+        T = self._T()
+        return x @ T[:3, :3].T + T[:3, 3]
+
     def _draw_attention(self) -> None:
         with self._lock:
-            att = self._attention
+            att = self._att()
             q = int(self.query.value)
-            if att is None or q < 0 or q >= len(att.query_idx) or "src" not in self._sp or "tgt" not in self._sp:
+            if att is None or q < 0 or att.side not in self._sp or self._key_side(att) not in self._sp:
                 return
-            qs = self._sp[att.side if att.side in self._sp else "src"]
-            key_side = "tgt" if att.kind in ("cross", "descriptor") or att.side == "src" else "src"
+            rows = np.flatnonzero(np.asarray(att.query_idx) == q)
+            if not len(rows):
+                self._md_att.content = f"{att.side} superpoint {q}: not among this map's recorded queries"
+                return
+            r = int(rows[0])
+            qs, key_side = self._sp[att.side], self._key_side(att)
             ks = self._sp[key_side]
-            keys = np.asarray(att.key_idx[q], np.int64)
-            w = np.asarray(att.weights[q], np.float64)
+            if q >= len(qs):
+                return
+            keys = np.asarray(att.key_idx[r], np.int64).reshape(-1)
+            w = np.asarray(att.weights[r], np.float64).reshape(-1)
             ok = (keys >= 0) & (keys < len(ks))
             keys, w = keys[ok], w[ok]
-            T = self._T()
-            p = qs[int(att.query_idx[q])].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-            kx = ks[keys].astype(np.float64)
-            if key_side == "src":
-                kx = kx @ T[:3, :3].T + T[:3, 3]
+            p = self._world(att.side, qs[q][None])[0]
+            kx = self._world(key_side, ks[keys])
             u = (w - w.min()) / (np.ptp(w) + 1e-12) if len(w) else w
             col = np.stack([255 * np.ones_like(u), 200 * (1 - u), 40 * np.ones_like(u)], axis=1).astype(np.uint8)
             seg = np.stack([np.repeat(p[None], len(kx), 0), kx], axis=1).astype(np.float32)
@@ -430,11 +460,12 @@ class JobScene:
             if ev.ray_origin is None or ev.ray_direction is None:
                 return
             with self._lock:
-                sp = self._sp.get("src")
+                att = self._att()
+                side = att.side if att is not None else "src"
+                sp = self._sp.get(side)
                 if sp is None or not len(sp):
                     return
-                T = self._T()
-                x = sp.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+                x = self._world(side, sp)
                 o, d = np.asarray(ev.ray_origin, np.float64), np.asarray(ev.ray_direction, np.float64)
                 d /= max(np.linalg.norm(d), 1e-12)
                 v = x - o

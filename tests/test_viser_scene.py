@@ -52,6 +52,20 @@ def test_scene_holds_the_run(run_events):
         sc.query.value = 2
         sc._draw_attention()
         assert "superpoint 2 ->" in sc._md_att.content and "att_lines" in sc._handles
+        # a learned network's maps slot in beside it: self attention of target queries looks at the target
+        from gegs.events import Attention
+
+        k = len(sc._sp["tgt"])
+        sc(Attention(layer=2, kind="self", side="tgt", query_idx=np.array([5, 9]),
+                     key_idx=np.array([[1, 2, 3], [4, 5, 6]]) % k, weights=np.array([[0.5, 0.3, 0.2]] * 2)))
+        assert len(sc.att_sel.options) == 2 and not sc.att_sel.disabled
+        sc.att_sel.value = "self attention, layer 2 (tgt queries)"
+        sc.query.value = 9
+        sc._draw_attention()
+        assert sc._md_att.content.startswith("superpoint 9 -> tgt superpoints 4 (0.500)")
+        sc.query.value = 7
+        sc._draw_attention()
+        assert "not among this map's recorded queries" in sc._md_att.content
         # toggling a layer hides its nodes
         sc.layers["src_cloud"].value = False
         sc._apply_visibility("src_cloud")
