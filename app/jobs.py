@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import queue
 import re
@@ -42,7 +41,7 @@ import numpy as np
 
 from gegs.config import RegistrationConfig
 from gegs.errors import GegsError
-from gegs.events import Event, RefineStep
+from gegs.events import Event, RefineStep, jsonable
 from gegs.pipeline import Cancelled, Pipeline
 from gegs.types import Pair
 
@@ -61,24 +60,7 @@ def new_job_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-def sanitize(v: Any) -> Any:
-    """``v`` as strict JSON values: NaN/Inf -> None (recursively), numpy scalars/arrays -> Python,
-    tuples -> lists, dict keys -> str; anything else unknown -> its ``str``."""
-    if v is None or isinstance(v, (bool, str, int)):
-        return v
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, np.ndarray):
-        return sanitize(v.tolist())
-    if isinstance(v, np.generic):
-        return sanitize(v.item())
-    if isinstance(v, dict):
-        return {str(k): sanitize(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [sanitize(x) for x in v]
-    if hasattr(v, "to_json"):
-        return sanitize(v.to_json())
-    return str(v)
+sanitize = jsonable  # strict JSON values (NaN/Inf -> null); one converter for events and job files
 
 
 def dumps(v: Any) -> str:

@@ -10,6 +10,7 @@ servers bind 127.0.0.1 only and the app's port is the one thing to expose.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 from pathlib import Path
 
@@ -23,6 +24,7 @@ router = APIRouter(prefix="/api")
 MAX_MESSAGE = 50 * 1024 * 1024  # viser's own limit
 
 
+@functools.lru_cache(maxsize=1)
 def viser_client_html() -> str:
     import viser
 
@@ -38,10 +40,7 @@ async def scene_view(job_id: str, request: Request) -> HTMLResponse:
         request.app.state.manager.get(job_id)
     except KeyError:
         raise HTTPException(404, f"unknown job {job_id!r}") from None
-    html = request.app.state.__dict__.setdefault("_viser_html", None)
-    if html is None:
-        html = request.app.state._viser_html = await run_in_threadpool(viser_client_html)
-    return HTMLResponse(html)
+    return HTMLResponse(await run_in_threadpool(viser_client_html))
 
 
 @router.websocket("/jobs/{job_id}/scene/ws")

@@ -45,6 +45,7 @@ from gegs.events import (
     RenderViews,
     SuperpointGaussians,
 )
+from gegs.geometry.se3 import quat_from_R  # (w, x, y, z): viser's order
 from gegs.viz import downsample_idx, line_colors, point_spacing, to_u8
 
 log = logging.getLogger(__name__)
@@ -68,14 +69,6 @@ _QUIET = threading.Lock()
 def _quiet():
     with _QUIET, contextlib.redirect_stdout(io.StringIO()):
         yield
-
-
-def wxyz_from_R(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), viser's order."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, np.float64)).as_quat()
-    return np.array([w, x, y, z])
 
 
 @dataclass
@@ -268,7 +261,7 @@ class JobScene:
             c2w = np.linalg.inv(np.asarray(V, np.float64))
             h = self.server.scene.add_camera_frustum(f"/cameras/{name}", fov=float(fov),
                                                      aspect=ev.width / ev.height, scale=0.03 * self._scale,
-                                                     color=(250, 160, 20), wxyz=wxyz_from_R(c2w[:3, :3]),
+                                                     color=(250, 160, 20), wxyz=quat_from_R(c2w[:3, :3]),
                                                      position=c2w[:3, 3])
             self._put(f"camera_{name}", h, "cameras")
 
@@ -349,7 +342,7 @@ class JobScene:
         if move_slider and int(self.slider.value) != k:
             self.slider.value = k
         frame = self._handles["src_frame"]
-        frame.wxyz = wxyz_from_R(step.T[:3, :3])
+        frame.wxyz = quat_from_R(step.T[:3, :3])
         frame.position = step.T[:3, 3]
         loss = "" if step.loss_total is None else f", loss {step.loss_total:.5g}"
         self._md_step.content = f"showing {k} / {len(self.steps) - 1}: **{step.label}**{loss}"

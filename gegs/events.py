@@ -11,6 +11,7 @@ raises is logged and detached; it never fails the registration.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -39,8 +40,9 @@ class Event:
         """JSON-ready dict (arrays as nested lists, NaN/Inf as None).
 
         With ``pack_min``, arrays of at least that many elements are packed instead: ``{"dtype":
-        "float32"|"int32"|..., "shape": [...], "base64": <little-endian bytes>}`` (a 60k-point cloud is
-        ~1 MB instead of ~15 MB of digits, and ~100x faster to write). :func:`event_from_json` reads both.
+        "float32"|"int32"|..., "shape": [...], "base64": <little-endian bytes>}`` (the demo pair's
+        PairLoaded: 3.7 MB instead of 14.7 MB of digits, and far faster to write). :func:`event_from_json`
+        reads both.
         """
         out: dict[str, Any] = {"type": self.type}
         for f in fields(self):
@@ -48,7 +50,7 @@ class Event:
             if pack_min is not None and isinstance(v, np.ndarray) and v.size >= pack_min:
                 out[f.name] = pack_array(v)
             else:
-                out[f.name] = _jsonable(v)
+                out[f.name] = jsonable(v)
         return out
 
 
@@ -218,7 +220,7 @@ def event_from_json(d: dict[str, Any]) -> Event:
                 v = np.asarray(v, dtype=np.float64)
         elif f.name == "names" and isinstance(v, list):
             v = tuple(v)
-        elif f.type in ("float",) and v is None:
+        elif f.type == "float" and v is None:
             v = float("nan")
         kw[f.name] = v
     return cls(**kw)
@@ -272,7 +274,13 @@ class QueuedObserver:
         self._thread.join(timeout)
 
 
-def _jsonable(v: Any) -> Any:
+def jsonable(v: Any) -> Any:
+    """``v`` as strict JSON values: NaN/Inf -> None (recursively), numpy arrays/scalars -> Python, tuples
+    -> lists, dict keys -> str, objects with ``to_json`` -> that (sanitized); anything else -> its str."""
+    if v is None or isinstance(v, (bool, str, int)):
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
     if isinstance(v, np.ndarray):
         if v.dtype.kind == "f":
             a = v.astype(np.float64)
@@ -280,17 +288,12 @@ def _jsonable(v: Any) -> Any:
                 return np.where(np.isfinite(a), a, None).astype(object).tolist()
             return a.tolist()
         return v.tolist()
-    if isinstance(v, (np.floating,)):
-        f = float(v)
-        return f if np.isfinite(f) else None
-    if isinstance(v, float):
-        return v if np.isfinite(v) else None
-    if isinstance(v, (np.integer, np.bool_)):
-        return v.item()
+    if isinstance(v, np.generic):
+        return jsonable(v.item())
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if hasattr(v, "to_json"):
-        return v.to_json()
-    return v
+        return jsonable(v.to_json())
+    return str(v)

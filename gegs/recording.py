@@ -68,8 +68,9 @@ def default_blueprint(views: list[str] | tuple[str, ...] = ()) -> rrb.Blueprint:
 class RerunRecorder:
     """Pipeline observer writing one rerun recording to ``path`` (an ``.rrd`` file).
 
-    With ``grpc_uri`` the same stream also goes to a live viewer. ``close()`` flushes and disconnects (idempotent); it runs by itself on Finished/Failed. Events after
-    close are ignored. Usable as a context manager.
+    With ``grpc_uri`` the same stream also goes to a live viewer. ``close()`` flushes and disconnects
+    (idempotent); it runs by itself on Finished/Failed. Events after close are ignored. Usable as a
+    context manager.
     """
 
     def __init__(self, path: str | os.PathLike, *, app_id: str = "gegs", recording_id: str | None = None,

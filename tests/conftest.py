@@ -75,3 +75,12 @@ def running_app(home: Path, env: dict | None = None):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """One line saying why the real-data tests skipped (``-q`` shows no skip reasons)."""
+    skipped = terminalreporter.stats.get("skipped", [])
+    n = sum(1 for r in skipped if "shared data not found" in str(getattr(r, "longrepr", "")))
+    if n:
+        terminalreporter.write_line(f"{n} tests skipped: the shared data was not found; set GEGS_SHARED_DATA "
+                                    "or place it at ../shared/data beside the repository to run them")
