@@ -303,8 +303,8 @@ def job_iteration(k: int, request: Request, job=Depends(existing_job)) -> dict[s
         raise HTTPException(404, f"job {job.id!r} has no iteration {k} ({len(steps)} recorded)")
     d = steps[k - 1]["data"]
     pose = d.get("T")
-    renders = {view: {side: _render_url(job.id, name) for side, name in r.items()}
-               for view, r in (d.get("renders") or {}).items()} if isinstance(d.get("renders"), dict) else {}
+    refs = d.get("renders") if isinstance(d.get("renders"), dict) else {}
+    renders = {view: {side: _render_url(job.id, name) for side, name in r.items()} for view, r in refs.items()}
     return {"job_id": job.id, "iteration": k, "seq": steps[k - 1]["seq"], "stage": d.get("stage"),
             "step": d.get("iteration"), "pose": pose,
             "losses": {"photo": d.get("loss_photo"), "geo": d.get("loss_geo"), "total": d.get("loss_total")},
@@ -378,8 +378,9 @@ class StepIn(BaseModel):
 async def job_scene_step(body: StepIn, request: Request, job=Depends(existing_job)) -> dict[str, Any]:
     """Show step ``step`` of the pose history in the job's scene (what its slider does)."""
     scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)
-    if not 0 <= body.step < max(scene.state()["n_steps"], 1):
-        raise HTTPException(422, f"step {body.step} is out of range: the scene has {scene.state()['n_steps']} steps")
+    n = len(scene.steps)
+    if not 0 <= body.step < max(n, 1):
+        raise HTTPException(422, f"step {body.step} is out of range: the scene has {n} steps")
     await run_in_threadpool(scene.select, body.step)
     return _scene_json(request, scene)
 

@@ -110,8 +110,8 @@ class JobScene:
         self._corr: dict[str, Correspondences] = {}
         self._atts: dict[str, Attention] = {}  # dropdown label -> the latest event of that map
         self._sp: dict[str, np.ndarray] = {}  # side -> superpoint centers (own frame)
-        self._views: RenderViews | None = None
         self._handles: dict[str, Any] = {}
+        self._layer_of: dict[str, str] = {}  # handle key -> its layer checkbox
         self._scale = 1.0
         self._closed = False
         self.n_picks = 0
@@ -153,21 +153,18 @@ class JobScene:
             self._md_renders = gui.add_markdown("renders appear with the fine stage")
             self._render_imgs: dict[str, Any] = {}
 
-    def _apply_visibility(self, key: str | None = None) -> None:
+    def _apply_visibility(self, layer: str | None = None) -> None:
+        """Show or hide the nodes of ``layer`` (all layers when None) as its checkbox says."""
         with self._lock:
-            names = {"src_cloud": ["src_cloud"], "tgt_cloud": ["tgt_cloud"], "src_gaussians": ["src_gaussians"],
-                     "tgt_gaussians": ["tgt_gaussians"], "superpoint_matches": ["matches_superpoint"],
-                     "point_matches": ["matches_point"], "attention": ["att_lines", "att_keys"],
-                     "cameras": [h for h in self._handles if h.startswith("camera_")]}
-            for k in [key] if key else list(names):
-                for h in names[k]:
-                    if h in self._handles:
-                        self._handles[h].visible = bool(self.layers[k].value)
+            for key, lay in self._layer_of.items():
+                if layer is None or lay == layer:
+                    self._handles[key].visible = bool(self.layers[lay].value)
 
     def _put(self, key: str, handle: Any, layer: str | None = None) -> None:
-        """Keep ``handle`` under ``key``; viser already dropped the older node of the same name."""
+        """Keep ``handle`` under ``key`` (in ``layer``); viser already dropped the older node of that name."""
         self._handles[key] = handle
         if layer is not None:
+            self._layer_of[key] = layer
             handle.visible = bool(self.layers[layer].value)
 
     # -- events -----------------------------------------------------------------------------------
@@ -254,7 +251,6 @@ class JobScene:
         self._add_step(Step(f"{label}: {ev.n_inliers} inliers", np.asarray(ev.T, np.float64)))
 
     def _on_RenderViews(self, ev: RenderViews) -> None:
-        self._views = ev
         fy = float(ev.Ks[0][1, 1])
         fov = 2.0 * np.arctan(0.5 * ev.height / fy)
         for name, V in zip(ev.names, ev.viewmats, strict=True):
