@@ -3,7 +3,7 @@ process, bound to the app's host, with analytics off.
 
 Every job's recording streams to its gRPC server (``grpc_uri``) as well as to the job's ``.rrd`` file;
 the page links to ``web_url``. Finished recordings open in the same viewer with
-``{web_viewer}/?url=<app>/api/jobs/<id>/recording.rrd`` (the app sends the CORS header for that).
+``{web_viewer}/?url=<app>/api/jobs/<id>/recording.rrd`` (``/api/viewer`` gives that prefix) (the app sends the CORS header for that).
 """
 
 from __future__ import annotations
@@ -65,9 +65,6 @@ class RerunViewer:
         """The viewer connected to the live stream (``host``: how the browser reaches this machine)."""
         h = host or self.local_host
         return f"http://{h}:{self.web_port}/?url={quote(f'rerun+http://{h}:{self.grpc_port}/proxy', safe='')}"
-
-    def file_url(self, rrd_url: str, host: str | None = None) -> str:
-        return f"http://{host or self.local_host}:{self.web_port}/?url={quote(rrd_url, safe='')}"
 
     @property
     def running(self) -> bool:

@@ -81,11 +81,6 @@ def _short(exc: BaseException, limit: int = 200) -> str:
     return text
 
 
-def _shape(a: Any) -> str:
-    shape = getattr(a, "shape", None)
-    return str(tuple(shape)) if shape is not None else type(a).__name__
-
-
 def _check_numeric(a: np.ndarray, source: str, field_name: str) -> None:
     if a.dtype.kind not in "biuf":
         raise InputError(

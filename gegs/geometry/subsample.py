@@ -49,26 +49,6 @@ def grid_subsample(
 
 
 @dataclass
-class Pyramid:
-    """Grid levels from dense to coarse: ``points[l]`` (N_l, 3), ``colors[l]`` (N_l, 3)."""
-
-    points: list[np.ndarray]
-    colors: list[np.ndarray]
-    voxels: list[float]
-
-
-def build_pyramid(xyz: np.ndarray, rgb: np.ndarray, voxels: list[float]) -> Pyramid:
-    """Successive grid subsampling at increasing voxel sizes (each level from the previous one)."""
-    pts, cols = [], []
-    cur_xyz, cur_rgb = xyz, rgb
-    for v in voxels:
-        cur_xyz, cur_rgb, _ = grid_subsample(cur_xyz, cur_rgb, v)
-        pts.append(cur_xyz)
-        cols.append(cur_rgb)
-    return Pyramid(pts, cols, list(voxels))
-
-
-@dataclass
 class Partition:
     """Point-to-superpoint partition.
 
