@@ -1,4 +1,4 @@
-"""Multi-level grid subsampling and the point-to-superpoint partition (pure numpy, no C++ build).
+"""Grid subsampling and the point-to-superpoint partition (pure numpy, no C++ build).
 
 KPConv-FPN backbones work on a pyramid of grid-subsampled clouds; the coarsest level is the set of
 superpoints (paper Sec. 3: P -> P~ -> P^). Each dense point belongs to its nearest superpoint, and a
