@@ -232,7 +232,8 @@ class JobScene:
         """Keep one map per (kind, layer, side); the dropdown picks which one is drawn. The training-free
         matcher sends one 'descriptor' map (similarity of a superpoint's descriptor to the other side's);
         the learned network will send its self/cross attention layers through the same event."""
-        what = "descriptor similarity" if ev.kind == "descriptor" else f"{ev.kind} attention, layer {ev.layer}"
+        what = {"descriptor": "descriptor similarity", "match": "superpoint match scores"}.get(
+            ev.kind, f"{ev.kind} attention, layer {ev.layer}")
         label = f"{what} ({ev.side} queries)"
         first = not self._atts
         self._atts[label] = ev

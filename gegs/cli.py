@@ -231,6 +231,31 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------- train
+def cmd_train(args: argparse.Namespace) -> int:
+    from gegs.config import TrainConfig
+    from gegs.errors import ConfigError
+
+    d: dict = {}
+    if args.config:
+        try:
+            d = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ConfigError(f"{args.config}: not a readable JSON config ({e})") from None
+    for key, val in (("out", args.out), ("data", args.data), ("max_minutes", args.max_minutes),
+                     ("iterations", args.iterations), ("device", args.device), ("init", args.init),
+                     ("lora_rank", args.lora)):
+        if val is not None:
+            d[key] = val
+    cfg = TrainConfig.from_dict(d)
+    from gegs.train.loop import train
+
+    summary = train(cfg, resume=args.resume, progress=not args.quiet and sys.stderr.isatty(),
+                    log=lambda m: print(m, file=sys.stderr))
+    print(json.dumps(summary, indent=2, default=_json_default))
+    return 0
+
+
 # ----------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gegs", description="GeGS-PCR colored point-cloud registration")
@@ -275,6 +300,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", metavar="JSON", help="config overrides for the GeGS methods (a JSON file)")
     s.add_argument("--json", metavar="OUT", help="write per-pair rows and the summary")
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("train", help="train the learned GeGS-PCR matcher (checkpoints, --resume, CSV + rerun logs)")
+    s.add_argument("config", nargs="?", help="TrainConfig overrides as JSON (see gegs.config.TrainConfig)")
+    s.add_argument("--out", help="run folder (default runs/train)")
+    s.add_argument("--data", help="a 3DMatch/Color3DMatch folder (gt.log + cloud_bin_*) to train on")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
+    s.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this many minutes")
+    s.add_argument("--iterations", type=int, help="total optimizer steps")
+    s.add_argument("--init", help="start from this checkpoint's weights (fine-tuning, LoRA)")
+    s.add_argument("--lora", type=int, help="LoRA rank: freeze the network and train adapters only")
+    s.add_argument("--device", help="torch device")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_train)
     return p
 
 

@@ -141,6 +141,129 @@ class FineConfig:
 
 
 @dataclass
+class ModelConfig:
+    """The learned GeGS-PCR network (``--matcher learned``, ``gegs.model``). A checkpoint carries its own
+    copy of this block (what the weights were trained with); the shipped weights' block wins over these
+    defaults when a checkpoint is loaded."""
+
+    weights: str = _f("", doc="checkpoint path; '' = the checkpoint shipped inside the package")
+    backbone: str = _f("lite", choices=("lite", "kpconv"),
+                       doc="'lite': FPFH + color encoder + a learned patch aggregator (CPU-trainable, ships); "
+                           "'kpconv': KPConv-FPN as in GeoTransformer's 3DMatch setup (paper-faithful)")
+    point_voxel: float = _f(0.06, range=(0.02, 0.5), doc="point level of the lite backbone (m): FPFH and point matching")
+    kpconv_voxel: float = _f(0.025, range=(0.01, 0.5), doc="first KPConv level voxel (m): levels v, 2v, 4v, then the superpoints; points decode to 2v (GeoTransformer 3DMatch: 2.5 cm)")
+    patch_size: int = _f(32, range=(4, 256), doc="points per superpoint patch in point matching")
+    dim: int = _f(128, range=(16, 512), doc="superpoint feature width d_t")
+    point_dim: int = _f(64, range=(8, 256), doc="point feature width")
+    color_dim: int = _f(32, range=(4, 128), doc="color encoder output width (eq. 2)")
+    heads: int = _f(4, range=(1, 16), doc="attention heads")
+    blocks: tuple = _f(("self", "cross", "self", "cross"),
+                       doc="attention layer order (eq. 20-21 + cross); GeoTransformer uses 3 x (self, cross), the "
+                           "CPU-trained default 2 x (measured: 0.6 s vs 2.0 s per training iteration with embed_dim 16 vs 32)")
+    embed_dim: int = _f(16, range=(8, 128), doc="width of each pairwise 3DGS embedding before the per-head bias")
+    sigma_d: float = _f(0.2, range=(0.01, 5.0), doc="eq. 22 distance sensitivity (m)")
+    sigma_gs: float = _f(0.05, range=(0.01, 0.1), doc="eq. 19 Gaussian embedding sensitivity")
+    sigma_a: float = _f(15.0, range=(1.0, 90.0), doc="eq. 24 angle sensitivity (deg)")
+    angle_k: int = _f(3, range=(1, 16), doc="eq. 24 neighbours k")
+    lambda_g: float = _f(0.5, range=(0.01, 1.0), doc="eq. 21 weight of the geometric bias")
+    geo_bias: str = _f("log1p_relu", choices=("log1p_relu", "linear"),
+                       doc="eq. 21 reading: lambda_g*log(1+relu(E W)) per head (default; the printed log(1+E) "
+                           "is undefined for E <= -1) or GeoTransformer's plain linear bias lambda_g*E W")
+    gs_embedding: str = _f("product", choices=("product", "sum"),
+                           doc="eq. 19 reading: PE(dSigma*dmu/sigma_gs) (printed '(dS + dS) dmu', the doubled term "
+                               "read as one) or PE((dSigma + dmu)/sigma_gs)")
+    gs_topk: int = _f(3, range=(2, 5), doc="eq. 5 top-k fusion of neighbouring Gaussians")
+    gs_encoder: str = _f("invariant", choices=("invariant", "raw"),
+                         doc="eq. 5 reading: mu and vec(Sigma) enter as rotation-invariant quantities (log eigenvalues, "
+                             "neighbour distances) so matching is SE(3)-invariant; 'raw' concatenates them as printed")
+    last_color: str = _f("raw", choices=("raw", "encoded"),
+                         doc="eq. 3 at l = L: concatenate the raw color vector (the text: 'without the color encoder') "
+                             "or the encoder's output")
+    color_space: str = _f("hsv", choices=("hsv", "lab", "rgb"), doc="Sec. 3.1: HSV indoors, LAB outdoors")
+    lora_rank: int = _f(0, range=(0, 64), doc="LoRA rank on the embedding and attention projections (0 = off)")
+    lora_alpha: float = _f(8.0, range=(0.1, 128.0), doc="LoRA scale numerator (scale = alpha / rank)")
+    sinkhorn_iterations: int = _f(20, range=(1, 200), doc="log-domain Sinkhorn iterations in point matching")
+    superpoint_top_k: int = _f(3, range=(1, 32), doc="candidate target superpoints per source superpoint")
+    max_superpoint_matches: int = _f(256, range=(8, 4096), doc="superpoint correspondences kept, best first")
+    point_threshold: float = _f(0.05, range=(0.0, 1.0), doc="minimum Sinkhorn assignment probability of a point match")
+    attention_top_k: int = _f(8, range=(1, 64), doc="attention weights per query kept for the debugger")
+    # Table 3 ablations (all on = the full model)
+    use_color: bool = _f(True, doc="False = 'w/o color': colors replaced by grey everywhere")
+    use_color_encoder: bool = _f(True, doc="False = 'w/o color encoder': raw color concatenated at every level")
+    use_3dgs: bool = _f(True, doc="False = 'w/o 3DGS': no Gaussian encoder (eq. 5) and no Gaussian embedding (eq. 19)")
+    use_geo_3dgs: bool = _f(True, doc="False = 'w/o Geometric-3DGS': no pairwise 3DGS embedding bias in self-attention")
+
+
+@dataclass
+class TrainConfig:
+    """``gegs train``: data, schedule and bookkeeping (the paper's setup: Adam, lr 1e-4, per-epoch decay,
+    batch size 1; GeoTransformer's losses). ``model`` is the network being trained."""
+
+    out: str = _f("runs/train", doc="run folder: checkpoints, metrics.csv, train.rrd")
+    seven_scenes: str = _f("", doc="7-Scenes-style RGB-D frame folder ('' = $GEGS_SHARED_DATA/7scenes_redkitchen/seq_0_499)")
+    train_first: int = _f(0, range=(0, 1_000_000), doc="first frame used for training pairs")
+    train_last: int = _f(399, range=(0, 1_000_000), doc="last frame used for training pairs (inclusive)")
+    val_first: int = _f(400, range=(0, 1_000_000), doc="first frame of the validation pairs (never trained on)")
+    val_last: int = _f(499, range=(0, 1_000_000), doc="last frame of the validation pairs (inclusive)")
+    val_stride: int = _f(5, range=(1, 100), doc="every n-th validation frame")
+    val_pairs: int = _f(40, range=(1, 10_000), doc="validation pairs used during training (evenly spaced)")
+    data: str = _f("", doc="a 3DMatch/Color3DMatch folder (cloud_bin_*.npy|ply + gt.log per scene) to train on instead")
+    synthetic_pairs: int = _f(60, range=(0, 100_000), doc="synthetic training pairs (seeds below 9000)")
+    synthetic_share: float = _f(0.3, range=(0.0, 1.0), doc="fraction of iterations drawn from synthetic pairs")
+    real_share_only: bool = _f(False, doc="train on real frames only (the LoRA adaptation stage)")
+    min_overlap: float = _f(0.1, range=(0.0, 1.0), doc="training pairs' overlap range (3DMatch convention, smaller side)")
+    max_overlap: float = _f(0.9, range=(0.0, 1.0), doc="...")
+    iterations: int = _f(20_000, range=(1, 10_000_000), doc="total optimizer steps")
+    max_minutes: float = _f(0.0, range=(0.0, 100_000.0), doc="stop (after a checkpoint) after this many minutes; 0 = no limit")
+    epoch_length: int = _f(1000, range=(1, 1_000_000), doc="iterations per 'epoch' (the lr decays once per epoch)")
+    lr: float = _f(1e-4, range=(1e-7, 1.0), doc="Adam learning rate")
+    lr_decay: float = _f(0.95, range=(0.1, 1.0), doc="lr factor per epoch")
+    weight_decay: float = _f(1e-6, range=(0.0, 1.0), doc="Adam weight decay")
+    grad_clip: float = _f(5.0, range=(0.0, 1000.0), doc="gradient norm clip (0 = off)")
+    point_loss_weight: float = _f(1.0, range=(0.0, 100.0), doc="weight of the point-matching loss")
+    point_pairs: int = _f(64, range=(1, 1024), doc="ground-truth superpoint pairs per iteration for the point loss")
+    max_superpoints: int = _f(384, range=(16, 100_000), doc="spatial crop of larger scans to this many superpoints per side")
+    rotation_deg: float = _f(180.0, range=(0.0, 180.0), doc="random rotation of the source, up to this angle")
+    depth_noise: float = _f(0.002, range=(0.0, 0.05), doc="extra depth noise (m) along the viewing ray, scaled by depth^2")
+    exposure: float = _f(0.2, range=(0.0, 1.0), doc="per-channel gain in [1-x, 1+x] and offset in [-x/4, x/4]")
+    checkpoint_minutes: float = _f(5.0, range=(0.1, 1000.0), doc="save a resumable checkpoint this often")
+    val_minutes: float = _f(15.0, range=(0.5, 10_000.0), doc="validate this often (and at the end)")
+    init: str = _f("", doc="start from this checkpoint's weights (fine-tuning / LoRA); '' = random init")
+    lora_rank: int = _f(0, range=(0, 64), doc="> 0: freeze the network and train rank-r LoRA adapters only")
+    seed: int = _f(0, doc="RNG seed (data order, augmentation, init)")
+    threads: int = _f(0, range=(0, 256), doc="torch threads (0 = torch's default)")
+    device: str = _f("cpu", doc="torch device")
+    cache: str = _f("", doc="feature cache folder ('' = ~/.cache/gegs/train)")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    registration: dict = field(default_factory=dict)  # RegistrationConfig overrides used for validation
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> TrainConfig:
+        d = dict(d or {})
+        reg = d.pop("registration", {})
+        cfg = _from_dict(cls, d, "")
+        if not isinstance(reg, dict):
+            raise ConfigError(f"config registration: expected an object, got {type(reg).__name__}")
+        cfg.registration = reg
+        return cfg.validate()
+
+    def validate(self) -> TrainConfig:
+        _validate(self, "")
+        RegistrationConfig.from_dict(self.registration)
+        if self.train_first > self.train_last or self.val_first > self.val_last:
+            raise ConfigError("config train_first..train_last / val_first..val_last: empty frame range")
+        if not (self.train_last < self.val_first or self.val_last < self.train_first):
+            raise ConfigError(f"config: training frames {self.train_first}-{self.train_last} overlap the validation "
+                              f"frames {self.val_first}-{self.val_last}; validation must never be trained on")
+        if self.min_overlap >= self.max_overlap:
+            raise ConfigError(f"config min_overlap {self.min_overlap} must be below max_overlap {self.max_overlap}")
+        return self
+
+
+@dataclass
 class RegistrationConfig:
     """The whole pipeline's configuration (coarse stage; the fine stage adds its own block)."""
 
@@ -152,6 +275,7 @@ class RegistrationConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
     fpfh: FPFHMatcherConfig = field(default_factory=FPFHMatcherConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     gaussian_registration: GaussianRegistrationConfig = field(default_factory=GaussianRegistrationConfig)
     fine: FineConfig = field(default_factory=FineConfig)
@@ -203,6 +327,11 @@ def _validate(obj, prefix: str) -> None:
             _validate(v, name)
             continue
         default = f.default
+        if isinstance(default, tuple) and default and isinstance(default[0], str):
+            allowed = set(default)
+            if not isinstance(v, tuple) or not v or not all(isinstance(x, str) and x in allowed for x in v):
+                raise ConfigError(f"config {name}: expected a non-empty list of {sorted(allowed)}, got {v!r}")
+            continue
         if isinstance(default, tuple):
             if not isinstance(v, tuple) or not all(isinstance(x, (int, float)) and x > 0 for x in v):
                 raise ConfigError(f"config {name}: expected a list of positive numbers, got {v!r}")

@@ -92,8 +92,9 @@ def make_matcher(cfg: RegistrationConfig):
     if cfg.matcher == "fpfh":
         return FPFHMatcher(cfg.fpfh)
     if cfg.matcher == "learned":
-        raise ConfigError("matcher 'learned': the learned GeGS-PCR network is not available yet "
-                          "(it lands with its own issue); use matcher 'fpfh'")
+        from gegs.registration.learned import LearnedMatcher
+
+        return LearnedMatcher(cfg.model, cfg.superpoints.voxel, cfg.device)
     raise ConfigError(f"unknown matcher {cfg.matcher!r} (expected fpfh or learned)")
 
 
@@ -210,8 +211,11 @@ class Pipeline:
         self.emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
                                   scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
                                   tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
-        self.emit(Attention(run_id=rid, layer=0, kind="descriptor", side="src",
+        self.emit(Attention(run_id=rid, layer=0, kind="match" if m.attention else "descriptor", side="src",
                             query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
+        for layer, kind, side, key_idx, weights in m.attention:  # the learned network's self/cross layers
+            self.emit(Attention(run_id=rid, layer=layer, kind=kind, side=side, query_idx=np.arange(len(key_idx)),
+                                key_idx=key_idx, weights=weights))
         self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
                                   src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
 

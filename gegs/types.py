@@ -6,14 +6,26 @@ Conventions used everywhere in GeGS:
   for a geometry-only cloud.
 - ``T_gt`` maps the **source into the target frame**: ``x_tgt = T[:3, :3] @ x_src + T[:3, 3]``
   (the convention of ``shared/data/pairs`` and of 3DMatch's ``gt.log`` after inversion where noted).
+
+Open3D interop: :meth:`PointCloud.from_open3d` and :meth:`PointCloud.to_open3d` (Open3D is imported only
+there). :func:`cloud_from_arrays` is the one place in-memory arrays are checked and turned into a
+:class:`PointCloud` (``gegs.register`` and ``from_open3d`` use it); file readers have their own rules.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from gegs.errors import InputError
+
+COLOR_RULE = ("integer colors are 0-255; float colors are [0, 1], unless some value is above 1: then the "
+              "whole array is read as 0-255 (negative, NaN or > 255 values are refused)")
+"""How in-memory colors are scaled (:func:`cloud_from_arrays`); pass ``uint8`` to leave no doubt."""
+_COLOR_TOL = 1e-6  # a float overshoot of [0, 1] this small is arithmetic noise, not 0-255 colors
 
 
 @dataclass
@@ -56,6 +68,32 @@ class PointCloud:
         xyz = (self.xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         return PointCloud(xyz, None if self.rgb is None else self.rgb.copy(), self.name, list(self.warnings))
 
+    @classmethod
+    def from_open3d(cls, pc: Any, *, name: str = "") -> PointCloud:
+        """A :class:`PointCloud` from an ``open3d.geometry.PointCloud`` (or ``open3d.t.geometry.PointCloud``).
+
+        Colors are used when the cloud has them (Open3D keeps them as floats in [0, 1]; the tensor
+        API's ``uint8`` colors are divided by 255; see :data:`COLOR_RULE`); normals are not carried.
+        Positions become float32. The point count and range are not checked here (``gegs.register``
+        checks them).
+
+        Raises:
+            InputError: labelled ``pc``: not an Open3D point cloud, NaN/Inf positions (Open3D's
+                ``pc.remove_non_finite_points()`` drops them), colors out of range.
+        """
+        xyz, rgb = open3d_arrays(pc, "pc")
+        return cloud_from_arrays(xyz, rgb, "pc", name=name, min_points=0, max_abs_coord=np.inf)
+
+    def to_open3d(self) -> Any:
+        """This cloud as an ``open3d.geometry.PointCloud`` (float64 points; colors when it has them)."""
+        import open3d as o3d
+
+        pc = o3d.geometry.PointCloud()
+        pc.points = o3d.utility.Vector3dVector(np.asarray(self.xyz, dtype=np.float64).reshape(-1, 3))
+        if self.rgb is not None:
+            pc.colors = o3d.utility.Vector3dVector(np.asarray(self.rgb, dtype=np.float64).reshape(-1, 3))
+        return pc
+
 
 @dataclass
 class Pair:
@@ -82,3 +120,93 @@ class Pair:
     @property
     def has_gt(self) -> bool:
         return self.T_gt is not None
+
+
+def open3d_arrays(pc: Any, label: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Positions and colors (None without) of an Open3D point cloud, legacy or tensor API, as numpy.
+
+    Raises:
+        InputError: labelled ``label`` when ``pc`` is not an Open3D point cloud.
+    """
+    o3d = sys.modules.get("open3d")  # an Open3D object exists only once open3d is imported
+    if o3d is not None and isinstance(pc, o3d.geometry.PointCloud):
+        xyz = np.asarray(pc.points, dtype=np.float64).reshape(-1, 3)
+        return xyz, (np.asarray(pc.colors).copy() if pc.has_colors() else None)
+    if o3d is not None and isinstance(pc, o3d.t.geometry.PointCloud):
+        if "positions" not in pc.point:
+            return np.zeros((0, 3)), None
+        xyz = pc.point.positions.cpu().numpy()
+        return xyz, (pc.point.colors.cpu().numpy() if "colors" in pc.point else None)
+    raise InputError(label, "not an Open3D point cloud", expected="open3d.geometry.PointCloud",
+                     got=type(pc).__name__)
+
+
+def cloud_from_arrays(
+    xyz: Any,
+    rgb: Any | None,
+    label: str,
+    *,
+    name: str = "",
+    min_points: int = 16,
+    max_abs_coord: float = 1e4,
+) -> PointCloud:
+    """Check in-memory positions and colors and build a :class:`PointCloud` (float32; colors in [0, 1]).
+
+    Stricter than the file readers, which drop NaN points with a warning: an array in memory is the
+    caller's to fix, so NaN/Inf positions or colors are refused. Colors follow :data:`COLOR_RULE`
+    (0-255 floats are noted in ``warnings``).
+
+    Raises:
+        InputError: labelled ``label`` (the argument), naming ``xyz`` or ``rgb``: not numeric, wrong
+            shape, NaN/Inf, fewer than ``min_points`` points, ``|coord| > max_abs_coord`` (metres
+            expected), colors out of range or of another length.
+    """
+    xyz = np.asarray(xyz)
+    if xyz.dtype.kind not in "iuf":
+        raise InputError(label, "positions are not numbers", expected="a float or integer array",
+                         got=f"dtype {xyz.dtype}", field="xyz")
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputError(label, "positions have the wrong shape", expected="(N, 3)", got=f"shape {xyz.shape}",
+                         field="xyz")
+    n = int(xyz.shape[0])
+    xyz64 = xyz.astype(np.float64, copy=False)
+    bad = ~np.isfinite(xyz64).all(axis=1)
+    if bad.any():
+        raise InputError(label, "positions contain NaN/Inf", expected="finite coordinates",
+                         got=f"{int(bad.sum())} of {n} points non-finite", field="xyz")
+    if n < min_points:
+        raise InputError(label, "too few points", expected=f"at least {min_points}", got=n, field="xyz")
+    if n and (max_abs := float(np.abs(xyz64).max())) > max_abs_coord:
+        raise InputError(label, "coordinates out of range (metres expected; subtract a common origin from "
+                         "georeferenced clouds)", expected=f"|coord| <= {max_abs_coord:g}",
+                         got=f"max |coord| {max_abs:.4g}", field="xyz")
+    warnings: list[str] = []
+    out_rgb = None if rgb is None else _unit_colors(np.asarray(rgb), n, label, warnings)
+    return PointCloud(xyz64.astype(np.float32), out_rgb, name, warnings)
+
+
+def _unit_colors(rgb: np.ndarray, n: int, label: str, warnings: list[str]) -> np.ndarray:
+    """Colors as float32 in [0, 1] by :data:`COLOR_RULE`."""
+    if rgb.dtype.kind not in "iuf":
+        raise InputError(label, "colors are not numbers", expected="float or integer colors",
+                         got=f"dtype {rgb.dtype}", field="rgb")
+    if rgb.shape != (n, 3):
+        raise InputError(label, "colors do not match the positions", expected=f"shape ({n}, 3)",
+                         got=f"shape {rgb.shape}", field="rgb")
+    if n == 0:
+        return rgb.astype(np.float32)
+    c = rgb.astype(np.float64)
+    bad = ~np.isfinite(c).all(axis=1)
+    if bad.any():
+        raise InputError(label, "colors contain NaN/Inf", expected="finite colors",
+                         got=f"{int(bad.sum())} of {n} points non-finite", field="rgb")
+    lo, hi = float(c.min()), float(c.max())
+    integer = rgb.dtype.kind in "iu"
+    if lo < -_COLOR_TOL or hi > 255.0:
+        raise InputError(label, "colors out of range", expected="0..255" if integer else "[0, 1] or 0..255",
+                         got=f"min {lo:.4g}, max {hi:.4g}", field="rgb")
+    if integer or hi > 1.0 + _COLOR_TOL:
+        c /= 255.0
+        if not integer:
+            warnings.append(f"colors read as 0-255 (max {hi:.4g} > 1): scaled by 1/255")
+    return np.clip(c, 0.0, 1.0).astype(np.float32)

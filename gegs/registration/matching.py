@@ -9,7 +9,7 @@ fine matching does. The learned matcher produces the same :class:`Matches`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,7 +27,8 @@ class Matches:
             came from.
         src_xyz, tgt_xyz (C, 3): the matched positions, each in its own frame.
         sim_topk_idx, sim_topk (Ks, k): per source superpoint, its most similar target superpoints
-            (for the attention view).
+            (for the attention view; the learned matcher: its superpoint match scores).
+        attention: the learned matcher's layers, ``(layer, kind, side, key_idx (K, k), weights (K, k))``.
     """
 
     sp_src: np.ndarray
@@ -41,6 +42,7 @@ class Matches:
     tgt_xyz: np.ndarray
     sim_topk_idx: np.ndarray
     sim_topk: np.ndarray
+    attention: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.src_idx)

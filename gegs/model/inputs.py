@@ -1,0 +1,178 @@
+"""What the network reads for one cloud, built from the pipeline's superpoints (no ground truth).
+
+Two steps, so training can cache the expensive one:
+
+1. :func:`scan_features` (numpy, ~0.1 s): from a :class:`~gegs.registration.superpoints.SuperpointCloud`
+   (dense level, superpoints, eq. 4 Gaussians) the point level of the lite backbone (grid-subsampled at
+   ``point_voxel``) with its FPFH descriptors, and the point-to-superpoint patches. FPFH and the
+   partition do not change under a rigid motion, so training computes this once per scan.
+2. :func:`side_inputs` (cheap): tensors for the network, optionally after a rigid motion ``A`` of the
+   scan and with replaced colors (training's augmentations), and the KPConv pyramid when needed.
+
+Inference (``gegs.registration.learned``) and training (``gegs.train``) both go through these two.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from gegs.geometry.color import convert, rgb_to_hsv
+from gegs.geometry.subsample import partition
+
+
+@dataclass
+class ScanFeatures:
+    """One scan in its own frame (numpy).
+
+    dense (M, 3), dense_assign (M,): the dense level and each point's superpoint.
+    points (N, 3), rgb (N, 3), fpfh (N, 33), patches (K, P) (-1 padded), assign (N,): the point level.
+    sp_xyz (K, 3), sp_cov (K, 3, 3), sp_opacity (K,), sp_rgb (K, 3): superpoint Gaussians (eq. 4).
+    has_color: False when the cloud had no color (grey is used).
+    """
+
+    dense: np.ndarray
+    dense_assign: np.ndarray
+    points: np.ndarray
+    rgb: np.ndarray
+    fpfh: np.ndarray
+    patches: np.ndarray
+    assign: np.ndarray
+    sp_xyz: np.ndarray
+    sp_cov: np.ndarray
+    sp_opacity: np.ndarray
+    sp_rgb: np.ndarray
+    has_color: bool = True
+
+    def to_npz_dict(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}{f.name}": np.asarray(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_npz(cls, d, prefix: str) -> ScanFeatures:
+        kw = {f.name: np.asarray(d[f"{prefix}{f.name}"]) for f in fields(cls)}
+        kw["has_color"] = bool(kw["has_color"])
+        return cls(**kw)
+
+
+@dataclass
+class SideInputs:
+    """One cloud, as tensors.
+
+    Attributes:
+        points (N, 3): point level positions. fpfh (N, 33): L2-normalized FPFH. color (N, 3): color
+            space vector in about [0, 1]. patches (K, P): point indices per superpoint (-1 padded);
+            mask (K, P). assign (N,): each point's superpoint.
+        sp_xyz (K, 3), sp_cov (K, 3, 3), sp_opacity (K,), sp_color (K, 3): the superpoint Gaussians
+            (eq. 4) and their mean color in the color space; sp_hue (K,) hue in [0, 1) (eq. 23).
+        voxel: superpoint grid voxel (m), the length unit of the Gaussian features.
+        pyramid: KPConv neighbour structure (``backbone='kpconv'`` only), else None.
+    """
+
+    points: torch.Tensor
+    fpfh: torch.Tensor
+    color: torch.Tensor
+    patches: torch.Tensor
+    mask: torch.Tensor
+    assign: torch.Tensor
+    sp_xyz: torch.Tensor
+    sp_cov: torch.Tensor
+    sp_opacity: torch.Tensor
+    sp_color: torch.Tensor
+    sp_hue: torch.Tensor
+    voxel: float
+    pyramid: object | None = None
+
+    def to(self, device) -> SideInputs:
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kw[f.name] = v.to(device) if hasattr(v, "to") else v
+        return SideInputs(**kw)
+
+    def transformed(self, T: np.ndarray) -> SideInputs:
+        """The same cloud moved by the rigid ``T`` (features kept: they are rotation invariant)."""
+        T = torch.as_tensor(np.asarray(T), dtype=torch.float32)
+        R, t = T[:3, :3], T[:3, 3]
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        kw["points"] = self.points @ R.T + t
+        kw["sp_xyz"] = self.sp_xyz @ R.T + t
+        kw["sp_cov"] = R @ self.sp_cov @ R.T
+        if self.pyramid is not None:  # neighbour indices are invariant; only the positions move
+            kw["pyramid"] = dataclasses.replace(self.pyramid, points=[p @ R.T + t for p in self.pyramid.points])
+        return SideInputs(**kw)
+
+
+def color_vector(rgb: np.ndarray, space: str) -> np.ndarray:
+    """RGB in [0, 1] -> the color space, scaled to about [0, 1] (LAB: L / 100, a and b / 100 + 0.5)."""
+    c = convert(np.asarray(rgb, dtype=np.float32), space).astype(np.float32)
+    if space == "lab":
+        c = c / 100.0 + np.array([0.0, 0.5, 0.5], np.float32)
+    return c
+
+
+def scan_features(sc, *, point_voxel: float, patch_size: int) -> ScanFeatures:
+    """``sc``: a SuperpointCloud. FPFH radii follow the training-free matcher (2 and 5 voxels)."""
+    from gegs.registration.features import describe
+
+    d = describe(sc.xyz, sc.rgb, voxel=point_voxel, color_bins=0)
+    part = partition(d.xyz, sc.superpoints, patch_size)
+    g = sc.gaussians
+    return ScanFeatures(
+        dense=sc.xyz.astype(np.float32), dense_assign=sc.partition.assign.astype(np.int32),
+        points=d.xyz.astype(np.float32), rgb=d.rgb.astype(np.float32), fpfh=d.desc[:, :33].astype(np.float32),
+        patches=part.patches.astype(np.int32), assign=part.assign.astype(np.int32),
+        sp_xyz=g.means.astype(np.float32), sp_cov=g.covariances.astype(np.float32),
+        sp_opacity=g.opacity.astype(np.float32), sp_rgb=g.rgb.astype(np.float32), has_color=bool(sc.has_color),
+    )
+
+
+def side_inputs(f: ScanFeatures, *, sp_voxel: float, color_space: str = "hsv", use_color: bool = True,
+                A: np.ndarray | None = None, rgb: np.ndarray | None = None, sp_rgb: np.ndarray | None = None,
+                backbone: str = "lite", kpconv_voxel: float = 0.05, patch_size: int = 32) -> SideInputs:
+    """Tensors for the network from cached features, the scan moved by ``A`` (4x4, optional) and its
+    colors replaced by ``rgb`` / ``sp_rgb`` (optional)."""
+    points, dense, sp_xyz, sp_cov = f.points, f.dense, f.sp_xyz, f.sp_cov
+    if A is not None:
+        A = np.asarray(A, dtype=np.float64)
+        R, t = A[:3, :3], A[:3, 3]
+        points = (points @ R.T + t).astype(np.float32)
+        dense = (dense @ R.T + t).astype(np.float32)
+        sp_xyz = (sp_xyz @ R.T + t).astype(np.float32)
+        sp_cov = (R @ sp_cov @ R.T).astype(np.float32)
+    rgb = f.rgb if rgb is None else rgb
+    sp_rgb = f.sp_rgb if sp_rgb is None else sp_rgb
+    if not (use_color and f.has_color):
+        rgb, sp_rgb = np.full_like(rgb, 0.5), np.full_like(sp_rgb, 0.5)
+    patches, assign, fpfh, pyramid = f.patches, f.assign, f.fpfh, None
+    if backbone == "kpconv":
+        from gegs.model.kpconv import build_pyramid
+
+        from gegs.geometry.subsample import grid_subsample
+
+        level0, _, _ = grid_subsample(dense, None, kpconv_voxel)  # build_pyramid expects points at its voxel
+        pyramid = build_pyramid(level0, sp_xyz, kpconv_voxel, num_stages=4)
+        points = pyramid.points[1].numpy()
+        part = partition(points, sp_xyz, patch_size)
+        patches, assign = part.patches, part.assign
+        from scipy.spatial import cKDTree
+
+        nn = cKDTree(f.points if A is None else (f.points @ A[:3, :3].T + A[:3, 3])).query(points)[1]
+        fpfh, rgb = fpfh[nn], rgb[nn]
+    t = lambda a, dt=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
+    patches = np.asarray(patches, dtype=np.int64)
+    return SideInputs(
+        points=t(points), fpfh=t(fpfh), color=t(color_vector(rgb, color_space)), patches=t(patches, torch.int64),
+        mask=t(patches >= 0, torch.bool), assign=t(assign, torch.int64), sp_xyz=t(sp_xyz), sp_cov=t(sp_cov),
+        sp_opacity=t(f.sp_opacity), sp_color=t(color_vector(sp_rgb, color_space)),
+        sp_hue=t(rgb_to_hsv(np.clip(sp_rgb, 0, 1))[:, 0]), voxel=float(sp_voxel), pyramid=pyramid,
+    )
+
+
+def prepare_side(sc, mcfg, sp_voxel: float) -> tuple[ScanFeatures, SideInputs]:
+    """Inference: a SuperpointCloud and a ModelConfig -> (its ScanFeatures, the network's inputs)."""
+    f = scan_features(sc, point_voxel=mcfg.point_voxel, patch_size=mcfg.patch_size)
+    return f, side_inputs(f, sp_voxel=sp_voxel, color_space=mcfg.color_space, use_color=mcfg.use_color,
+                          backbone=mcfg.backbone, kpconv_voxel=mcfg.kpconv_voxel, patch_size=mcfg.patch_size)

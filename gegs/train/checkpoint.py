@@ -1,0 +1,63 @@
+"""Checkpoints: resumable training state, and the slim inference checkpoint that ships in the package.
+
+A checkpoint always carries the :class:`~gegs.config.ModelConfig` the weights were trained with, so
+loading one never depends on the defaults of the code that loads it. Files are written to a temporary
+name and renamed, so a crash mid-write never leaves a torn checkpoint behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gegs.config import ModelConfig, _from_dict
+from gegs.errors import InputError
+
+SHIPPED = Path(__file__).resolve().parent.parent / "weights" / "gegs_lite.pt"
+
+
+def save(path: str | Path, payload: dict[str, Any]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def model_config_from(d: dict) -> ModelConfig:
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    return _from_dict(ModelConfig, {k: v for k, v in d.items() if k in known}, ".model")
+
+
+def load(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such checkpoint", expected="a .pt file written by gegs train", got="missing")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user-facing problem
+        raise InputError(path, "not a GeGS checkpoint", expected="a .pt file written by gegs train",
+                         got=f"{type(e).__name__}") from None
+    if not isinstance(ck, dict) or "model" not in ck or "model_config" not in ck:
+        raise InputError(path, "not a GeGS checkpoint", expected="keys 'model' and 'model_config'",
+                         got=f"{sorted(ck) if isinstance(ck, dict) else type(ck).__name__}")
+    return ck
+
+
+def load_model(path: str | Path | None = None, device: str = "cpu"):
+    """The network of a checkpoint (default: the shipped one), in eval mode, and its ModelConfig."""
+    from gegs.model.gegs_pcr import build_model
+
+    ck = load(path or SHIPPED)
+    mcfg = model_config_from(ck["model_config"])
+    net = build_model(mcfg)
+    missing, unexpected = net.load_state_dict(ck["model"], strict=False)
+    if missing or unexpected:
+        raise InputError(path or SHIPPED, "checkpoint does not fit its model config",
+                         expected="matching parameter names", got=f"missing {missing[:3]}, unexpected {unexpected[:3]}")
+    return net.to(device).eval(), mcfg, ck.get("meta", {})

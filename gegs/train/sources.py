@@ -1,0 +1,233 @@
+"""Training and validation scans with ground-truth pairs, from three kinds of data, cached on disk.
+
+- RGB-D frame folders (7-Scenes layout, e.g. ``shared/data/7scenes_redkitchen/seq_0_499``): every frame
+  of a range becomes a scan (back-projected at 1 cm as the benchmark pairs are); candidate pairs are all
+  frames within ``max_gap`` of each other, their overlap measured by the 3DMatch convention on the
+  cached 2.5 cm level (3.75 cm radius, smaller side) from the dataset poses.
+- The synthetic generator (``gegs.data.synthetic``), training seeds only (< 9000), each pair at an
+  overlap drawn uniformly from the training range.
+- 3DMatch / Color3DMatch scene folders (``cloud_bin_k.npy`` or ``.ply`` fragments + ``gt.log``), so a
+  user with those datasets trains on the paper's protocol: ``gegs train --data PATH``.
+
+A :class:`ScanSet` is cached as one ``.npz`` in the cache folder, keyed by what produced it, so a resumed
+or repeated run does not redo the preprocessing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gegs.config import RegistrationConfig
+from gegs.model.inputs import ScanFeatures
+from gegs.types import PointCloud
+
+
+@dataclass
+class ScanSet:
+    """Scans and ground-truth pairs among them.
+
+    pairs (P, 2) int: (src scan, tgt scan); T (P, 4, 4): src -> tgt; overlap (P,): smaller side.
+    """
+
+    name: str
+    scans: list[ScanFeatures]
+    pairs: np.ndarray
+    T: np.ndarray
+    overlap: np.ndarray
+
+    def select(self, keep: np.ndarray) -> ScanSet:
+        return ScanSet(self.name, self.scans, self.pairs[keep], self.T[keep], self.overlap[keep])
+
+    def save(self, path: Path) -> None:
+        d: dict[str, np.ndarray] = {"pairs": self.pairs, "T": self.T, "overlap": self.overlap,
+                                    "n": np.array(len(self.scans)), "name": np.array(self.name)}
+        for k, s in enumerate(self.scans):
+            d.update(s.to_npz_dict(f"s{k}_"))
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **d)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> ScanSet:
+        with np.load(path) as d:
+            scans = [ScanFeatures.from_npz(d, f"s{k}_") for k in range(int(d["n"]))]
+            return cls(str(d["name"]), scans, d["pairs"], d["T"], d["overlap"])
+
+
+def scan_features(cloud: PointCloud, reg: RegistrationConfig) -> ScanFeatures:
+    """Preprocess one scan exactly as inference does (``build_superpoints`` + the point level)."""
+    from gegs.model import inputs
+    from gegs.registration.superpoints import build_superpoints
+
+    sc = build_superpoints(cloud, reg.preprocess, reg.superpoints)
+    return inputs.scan_features(sc, point_voxel=reg.model.point_voxel, patch_size=reg.model.patch_size)
+
+
+def cache_dir(folder: str = "") -> Path:
+    p = Path(folder) if folder else Path(os.environ.get("GEGS_CACHE", Path.home() / ".cache" / "gegs" / "train"))
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _key(kind: str, params: dict, reg: RegistrationConfig) -> str:
+    rel = {"pre": reg.preprocess.voxel, "sp": reg.superpoints.voxel, "patch": reg.superpoints.patch_size,
+           "lam": reg.superpoints.normal_lambda, "pv": reg.model.point_voxel, "pp": reg.model.patch_size, "v": 2}
+    h = hashlib.sha1(json.dumps([kind, params, rel], sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return f"{kind}_{h}"
+
+
+def _cached(kind: str, params: dict, reg: RegistrationConfig, cache: str, build) -> ScanSet:
+    path = cache_dir(cache) / f"{_key(kind, params, reg)}.npz"
+    if path.exists():
+        try:
+            return ScanSet.load(path)
+        except Exception:  # a torn or stale cache file is rebuilt, never trusted
+            path.unlink(missing_ok=True)
+    s = build()
+    s.save(path)
+    return s
+
+
+def _map(fn, items, workers: int):
+    if workers <= 1 or len(items) < 4:
+        return [fn(x) for x in items]
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return pool.map(fn, items, chunksize=max(1, len(items) // (4 * workers)))
+
+
+def _min_overlap(a: np.ndarray, b: np.ndarray, T: np.ndarray, radius: float = 0.0375) -> float:
+    from gegs.geometry.neighbors import overlap_fraction
+
+    T = np.asarray(T, dtype=np.float64)
+    a2 = a.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    return min(overlap_fraction(a2, b, radius), overlap_fraction(b, a2, radius))
+
+
+# ----------------------------------------------------------------------------------- RGB-D frames
+def _frame_job(args):
+    folder, i, reg_dict = args
+    from gegs.data.rgbd import RGBDSequence, frame_cloud
+
+    seq = RGBDSequence.detect(folder)
+    return scan_features(frame_cloud(seq, i, voxel=0.01), RegistrationConfig.from_dict(reg_dict))
+
+
+def rgbd_frames(folder: str | Path, first: int, last: int, reg: RegistrationConfig, *, stride: int = 1,
+                max_gap: int = 150, pair_stride: int = 1, cache: str = "", workers: int = 2) -> ScanSet:
+    """Frames ``first..last`` (every ``stride``-th) of an RGB-D folder, and their pairs (i < j, j - i <=
+    ``max_gap`` frames, every ``pair_stride``-th partner) with overlap > 0."""
+    from gegs.data.rgbd import RGBDSequence
+
+    folder = str(Path(folder).resolve())
+    seq = RGBDSequence.detect(folder)
+    ids = [f for f in seq.frames if first <= f <= last][::stride]
+    params = {"folder": folder, "ids": ids, "gap": max_gap, "ps": pair_stride}
+
+    def build() -> ScanSet:
+        scans = _map(_frame_job, [(folder, i, reg.to_dict()) for i in ids], workers)
+        poses = [seq.pose(i) for i in ids]
+        pairs, Ts, ovs = [], [], []
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids), pair_stride):
+                if ids[b] - ids[a] > max_gap:
+                    break
+                T = np.linalg.inv(poses[b]) @ poses[a]
+                o = _min_overlap(scans[a].dense, scans[b].dense, T)
+                if o > 0:
+                    pairs.append((a, b))
+                    Ts.append(T)
+                    ovs.append(o)
+        return ScanSet(Path(folder).name, scans, np.array(pairs, np.int64).reshape(-1, 2),
+                       np.array(Ts).reshape(-1, 4, 4), np.array(ovs, np.float32))
+
+    return _cached("rgbd", params, reg, cache, build)
+
+
+# ----------------------------------------------------------------------------------- synthetic
+def _synth_job(args):
+    seed, overlap, reg_dict = args
+    from gegs.data.synthetic import is_eval_seed, make_pair
+
+    if is_eval_seed(seed):
+        raise ValueError(f"seed {seed} is reserved for evaluation")
+    reg = RegistrationConfig.from_dict(reg_dict)
+    p = make_pair(overlap=overlap, seed=seed)
+    return scan_features(p.src, reg), scan_features(p.tgt, reg), p.T_gt
+
+
+def synthetic(n: int, reg: RegistrationConfig, *, min_overlap: float = 0.1, max_overlap: float = 0.9,
+              seed0: int = 0, cache: str = "", workers: int = 2) -> ScanSet:
+    """``n`` synthetic pairs, seeds ``seed0..seed0+n-1`` (all < 9000), overlap uniform in the range."""
+    from gegs.data.synthetic import EVAL_SEED_START
+
+    if seed0 + n > EVAL_SEED_START:
+        raise ValueError(f"synthetic training seeds must stay below {EVAL_SEED_START}")
+    rng = np.random.default_rng(12345 + seed0)
+    jobs = [(seed0 + k, round(float(rng.uniform(max(min_overlap, 0.1), min(max_overlap, 0.9))), 3), reg.to_dict())
+            for k in range(n)]
+
+    def build() -> ScanSet:
+        out = _map(_synth_job, jobs, workers)
+        scans = [s for a, b, _ in out for s in (a, b)]
+        Ts = np.array([T for _, _, T in out]).reshape(-1, 4, 4)
+        pairs = np.array([(2 * k, 2 * k + 1) for k in range(len(out))], np.int64).reshape(-1, 2)
+        ovs = np.array([_min_overlap(scans[a].dense, scans[b].dense, T) for (a, b), T in zip(pairs, Ts)], np.float32)
+        return ScanSet("synthetic", scans, pairs, Ts, ovs)
+
+    return _cached("synth", {"jobs": [j[:2] for j in jobs]}, reg, cache, build)
+
+
+# ----------------------------------------------------------------------------------- 3DMatch layouts
+def _fragment_job(args):
+    path, reg_dict = args
+    from gegs.io import read_cloud
+
+    return scan_features(read_cloud(path), RegistrationConfig.from_dict(reg_dict))
+
+
+def threedmatch(root: str | Path, reg: RegistrationConfig, *, cache: str = "", workers: int = 2) -> ScanSet:
+    """Every scene folder under ``root`` (itself included) holding ``gt.log`` and ``cloud_bin_k``
+    fragments (.npy as Color3DMatch ships them, or .ply/.pcd). Pairs follow ``gt.log``: src =
+    ``cloud_bin_j``, tgt = ``cloud_bin_i``, ``T`` = the logged matrix (j into i)."""
+    from gegs.data.threedmatch import log_entry_to_pair_T, read_gt_log
+
+    root = Path(root).resolve()
+    logs = sorted(root.rglob("gt.log"))
+    if not logs:
+        from gegs.errors import InputError
+
+        raise InputError(root, "no gt.log found", expected="scene folders with gt.log and cloud_bin_*.npy|ply",
+                         got="none")
+    scan_paths: list[Path] = []
+    entries = []
+    for log in logs:
+        for e in read_gt_log(log):
+            ids = []
+            for k in (e.j, e.i):
+                cands = [log.parent / f"cloud_bin_{k}{ext}" for ext in (".npy", ".ply", ".pcd")]
+                p = next((c for c in cands if c.exists()), None)
+                if p is None:
+                    break
+                if p not in scan_paths:
+                    scan_paths.append(p)
+                ids.append(scan_paths.index(p))
+            if len(ids) == 2:
+                entries.append((ids[0], ids[1], log_entry_to_pair_T(e)))
+    params = {"root": str(root), "files": [str(p) for p in scan_paths]}
+
+    def build() -> ScanSet:
+        scans = _map(_fragment_job, [(str(p), reg.to_dict()) for p in scan_paths], workers)
+        pairs = np.array([(a, b) for a, b, _ in entries], np.int64).reshape(-1, 2)
+        Ts = np.array([T for _, _, T in entries]).reshape(-1, 4, 4)
+        ovs = np.array([_min_overlap(scans[a].dense, scans[b].dense, T) for (a, b), T in zip(pairs, Ts)], np.float32)
+        return ScanSet(root.name, scans, pairs, Ts, ovs)
+
+    return _cached("3dmatch", params, reg, cache, build)
