@@ -21,8 +21,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from gegs._open3d import defer_plotly
 from gegs.errors import ConfigError, GegsError, InputError
 from gegs.types import Pair, PointCloud
+
+defer_plotly()  # Open3D, whenever it is imported, skips dash/plotly (gegs/_open3d.py)
 
 if TYPE_CHECKING:
     from gegs.api import Pipeline, RegistrationResult, register, register_pair

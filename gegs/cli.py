@@ -145,7 +145,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     from gegs.pipeline import Pipeline
 
     cfg = RegistrationConfig.from_dict(json.loads(Path(args.config).read_text()) if args.config else None)
-    cfg.matcher = args.matcher
+    if args.matcher:
+        cfg.matcher = args.matcher
+    if args.weights:
+        cfg.model.weights = args.weights
     cfg.coarse = args.coarse
     cfg.device = args.device
     if args.no_gaussian:
@@ -160,19 +163,49 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.coarse == "none" and init is None:
         raise GegsError("--coarse none runs only the fine stage and needs a start pose: add --init FILE")
 
-    pipe = Pipeline(cfg)  # validates the config and the matcher before any file is read
-    pair = load_inputs(args.inputs, args.gt)
-    for c in (pair.src, pair.tgt):
-        for w in c.warnings:
-            print(f"gegs: warning: {c.name}: {w}", file=sys.stderr)
+    batch = len(args.inputs) > 2 or (len(args.inputs) == 2 and all(_is_pair_file(Path(p)) for p in args.inputs))
+    if batch:
+        bad = [p for p in args.inputs if not _is_pair_file(Path(p))]
+        if bad:
+            raise InputError(bad[0], "several inputs must all be pair .npz files", expected="PAIR.npz ...",
+                             got=Path(bad[0]).name)
+        for flag, val in (("--gt", args.gt), ("--init", args.init), ("--rrd", args.rrd), ("--json", args.json)):
+            if val:
+                raise GegsError(f"{flag} takes one registration; with several pairs use --json-dir DIR")
+    elif args.json_dir:
+        raise GegsError("--json-dir is for several pairs; use --json OUT for one")
+
+    pipe = Pipeline(cfg)  # validates the config and the matcher before any file is read (start-up paid once)
     obs = _progress_observer(not args.quiet and sys.stderr.isatty())
     if obs is not None:
         pipe.emit.add(obs)
+    if not batch:
+        pair = load_inputs(args.inputs, args.gt)
+        res = _register_one(pipe, pair, init, args.rrd, args.json)
+        return 0 if res.success else 3
+    from gegs.data.pairs import load_pair
+
+    worst = 0
+    for path in args.inputs:
+        pair = load_pair(path)
+        print(f"== {pair.name or Path(path).stem}")
+        out = Path(args.json_dir) / f"{Path(path).stem}.json" if args.json_dir else None
+        res = _register_one(pipe, pair, None, None, out)
+        worst = max(worst, 0 if res.success else 3)
+    return worst
+
+
+def _register_one(pipe, pair, init, rrd: str | None, json_path) -> object:
+    """One registration: warnings, the optional rerun recording, the 4x4 on stdout, status on stderr,
+    the JSON file."""
+    for c in (pair.src, pair.tgt):
+        for w in c.warnings:
+            print(f"gegs: warning: {c.name}: {w}", file=sys.stderr)
     recorder = None
-    if args.rrd:
+    if rrd:
         from gegs.recording import RerunRecorder
 
-        recorder = RerunRecorder(args.rrd, recording_id=f"{pair.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        recorder = RerunRecorder(rrd, recording_id=f"{pair.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         pipe.emit.add(recorder)
     try:
         res = pipe.run(pair, init=init)
@@ -190,10 +223,10 @@ def cmd_register(args: argparse.Namespace) -> int:
         rmse = "n/a" if m.get("rmse_m") is None else f"{m['rmse_m']:.4f} m"
         print(f"gegs: vs ground truth: RRE {m['rre_deg']:.3f} deg, RTE {m['rte_m'] * 100:.2f} cm, RMSE {rmse}, "
               f"within 15 deg / 30 cm: {m['success']}", file=sys.stderr)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2, default=_json_default))
-    return 0 if res.success else 3
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(out, indent=2, default=_json_default))
+    return res
 
 
 # ---------------------------------------------------------------------------------------- bench
@@ -250,8 +283,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig.from_dict(d)
     from gegs.train.loop import train
 
+    overrides = {k: v for k, v in (("iterations", args.iterations), ("max_minutes", args.max_minutes)) if v is not None}
     summary = train(cfg, resume=args.resume, progress=not args.quiet and sys.stderr.isatty(),
-                    log=lambda m: print(m, file=sys.stderr))
+                    log=lambda m: print(m, file=sys.stderr), resume_overrides=overrides)
     print(json.dumps(summary, indent=2, default=_json_default))
     return 0
 
@@ -274,10 +308,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("register", help="register SRC onto TGT (or a PAIR.npz); prints the 4x4 transform")
-    s.add_argument("inputs", nargs="+", metavar="FILE", help="PAIR.npz, or SRC TGT in any readable format")
+    s.add_argument("inputs", nargs="+", metavar="FILE",
+                   help="PAIR.npz, or SRC TGT in any readable format, or several PAIR.npz (start-up paid once)")
     s.add_argument("--json", metavar="OUT", help="write transform, timings, iterations, metrics as JSON")
+    s.add_argument("--json-dir", metavar="DIR", help="several pairs: write DIR/<pair>.json for each")
     s.add_argument("--gt", metavar="FILE", help="4x4 ground-truth transform (text) for metrics")
-    s.add_argument("--matcher", choices=["fpfh", "learned"], default="fpfh")
+    s.add_argument("--matcher", choices=["fpfh", "learned"], default=None,
+                   help="superpoint matcher: the learned GeGS-PCR network or the training-free FPFH+color one "
+                        "(default: the config's, see gegs.config)")
+    s.add_argument("--weights", metavar="CKPT", help="learned matcher: a checkpoint from gegs train (default: the shipped one)")
     s.add_argument("--coarse", choices=["lgr", "ransac", "none"], default="lgr",
                    help="robust estimator, or 'none' to skip the coarse stage (needs --init)")
     s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")

@@ -105,7 +105,11 @@ class Pipeline:
         self.config = (config or RegistrationConfig()).validate()
         check_device(self.config.device)
         self.emit = Dispatcher(observers)
-        self.matcher = make_matcher(self.config)
+        from gegs.warmup import warm_up
+
+        t0 = time.perf_counter()
+        self.matcher = make_matcher(self.config)  # a learned matcher loads its weights here
+        self._startup = time.perf_counter() - t0 + warm_up(self.config.fine.enabled, self.config.device)
 
     def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,
             cancel: threading.Event | None = None) -> RegistrationResult:
@@ -150,6 +154,7 @@ class Pipeline:
             result = RegistrationResult(T, T, True, "coarse stage skipped; start pose given", 0, 0.0, "init")
             self._fine(pair, result, None, rid, cancel, timings)
             timings["total"] = time.perf_counter() - t_start
+            self._startup_timing(timings)
             result.timings = timings
             return self._with_metrics(result, pair)
 
@@ -198,7 +203,13 @@ class Pipeline:
         if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
             self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings)
         timings["total"] = time.perf_counter() - t_start
+        self._startup_timing(timings)
         return self._with_metrics(result, pair)
+
+    def _startup_timing(self, timings: dict[str, float]) -> None:
+        """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
+        before its first run, outside ``total``; 0 on later runs."""
+        timings["startup"], self._startup = self._startup, 0.0
 
     def _emit_matches(self, rid: str, pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> None:
         """Correspondences (superpoint, point) and the descriptor-similarity Attention event. With

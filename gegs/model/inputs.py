@@ -148,9 +148,8 @@ def side_inputs(f: ScanFeatures, *, sp_voxel: float, color_space: str = "hsv", u
         rgb, sp_rgb = np.full_like(rgb, 0.5), np.full_like(sp_rgb, 0.5)
     patches, assign, fpfh, pyramid = f.patches, f.assign, f.fpfh, None
     if backbone == "kpconv":
-        from gegs.model.kpconv import build_pyramid
-
         from gegs.geometry.subsample import grid_subsample
+        from gegs.model.kpconv import build_pyramid
 
         level0, _, _ = grid_subsample(dense, None, kpconv_voxel)  # build_pyramid expects points at its voxel
         pyramid = build_pyramid(level0, sp_xyz, kpconv_voxel, num_stages=4)

@@ -100,7 +100,7 @@ class PairSampler:
     def draw(self, iteration: int) -> tuple[np.random.Generator, ScanSet, int]:
         rng = np.random.default_rng([self.cfg.seed, iteration])
         if self.synth is not None and (not self.bins or rng.random() < self.cfg.synthetic_share):
-            ok = np.nonzero((self.synth.overlap >= self.cfg.min_overlap - 0.05))[0]
+            ok = np.nonzero(self.synth.overlap >= self.cfg.min_overlap - 0.05)[0]
             return rng, self.synth, int(rng.choice(ok if len(ok) else np.arange(len(self.synth.pairs))))
         ss, k = self.bins[int(rng.integers(len(self.bins)))]
         return rng, ss, int(rng.choice(k))
@@ -222,8 +222,12 @@ class Logger:
             self.rec.disconnect()
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=print) -> dict[str, Any]:
-    """Run (or resume) training. Returns a summary (iterations, best validation, paths)."""
+def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=print,
+          resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run (or resume) training. Returns a summary (iterations, best validation, paths).
+
+    On ``resume`` the run's own config (stored in ``out/last.pt``) wins; ``resume_overrides`` may
+    extend it (``iterations``, ``max_minutes``, ``val_minutes``, ``checkpoint_minutes``)."""
     from tqdm import tqdm
 
     reg = RegistrationConfig.from_dict(cfg.registration)
@@ -240,7 +244,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
         if not last_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {last_path}")
         state = torch.load(last_path, map_location="cpu", weights_only=False)
-        cfg = TrainConfig.from_dict(state["train_config"])  # the run's own config wins on resume
+        stored = state["train_config"]
+        for k, v in (resume_overrides or {}).items():
+            if k not in ("iterations", "max_minutes", "val_minutes", "checkpoint_minutes"):
+                raise ValueError(f"--resume: {k} cannot change in a resumed run")
+            stored[k] = v
+        cfg = TrainConfig.from_dict(stored)  # the run's own config wins on resume
         reg.model = cfg.model
 
     net = build_model(cfg.model)
@@ -250,7 +259,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
         init_cfg = checkpoint.model_config_from(ck["model_config"])
         net = build_model(dataclasses.replace(init_cfg, lora_rank=0))
         net.load_state_dict(ck["model"])
-        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank)
+        # the architecture comes from the checkpoint; the input ablation 'w/o color' may be switched on
+        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank, use_color=cfg.model.use_color)
         reg.model = cfg.model
     if cfg.lora_rank > 0:
         n_trainable = enable_lora(net, cfg.lora_rank, cfg.model.lora_alpha)

@@ -1,0 +1,99 @@
+"""gegs train: exact resume, the 3DMatch-layout reader, and the shipped checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gegs.config import TrainConfig
+
+
+def _cfg(tmp_path, shared_data, out: str, **kw) -> TrainConfig:
+    d = {"out": str(tmp_path / out), "cache": str(tmp_path / "cache"),
+         "seven_scenes": str(shared_data / "7scenes_redkitchen" / "seq_0_499"),
+         "train_first": 0, "train_last": 6, "val_first": 400, "val_last": 410, "val_stride": 10, "val_pairs": 1,
+         "synthetic_pairs": 0, "threads": 1, "val_minutes": 1000, "checkpoint_minutes": 1000, "min_overlap": 0.1,
+         "max_overlap": 1.0,
+         "model": {"dim": 32, "point_dim": 16, "color_dim": 8, "embed_dim": 8, "heads": 2, "blocks": ["self", "cross"]},
+         **kw}
+    return TrainConfig.from_dict(d)
+
+
+def _losses(path) -> list[float]:
+    with open(path / "metrics.csv") as f:
+        return [float(r["loss"]) for r in csv.DictReader(f)]
+
+
+@pytest.mark.shared_data
+def test_resume_gives_the_same_next_loss(tmp_path, shared_data):
+    from gegs.train.loop import train
+
+    a = train(_cfg(tmp_path, shared_data, "straight", iterations=4), progress=False, log=lambda m: None)
+    assert a["iteration"] == 4
+    train(_cfg(tmp_path, shared_data, "split", iterations=2), progress=False, log=lambda m: None)
+    b = train(_cfg(tmp_path, shared_data, "split", iterations=2), resume=True, progress=False, log=lambda m: None,
+              resume_overrides={"iterations": 4})
+    assert b["iteration"] == 4
+    la, lb = _losses(tmp_path / "straight"), _losses(tmp_path / "split")
+    assert len(la) == len(lb) == 4
+    assert np.allclose(la, lb, rtol=1e-5, atol=1e-6), (la, lb)
+    assert len(set(np.round(la, 6))) > 1  # the losses move: the comparison can fail
+    # the best checkpoint carries its model config and validation figures
+    from gegs.train.checkpoint import load
+
+    ck = load(tmp_path / "straight" / "best.pt")
+    assert ck["model_config"]["dim"] == 32 and "rr" in ck["meta"]["val"]
+
+
+@pytest.mark.shared_data
+def test_train_reads_the_3dmatch_layout(tmp_path, shared_data):
+    """A Color3DMatch-style folder (cloud_bin_k.npy, N x 6, + gt.log) is a training source as is."""
+    from gegs.data.pairs import load_pair
+    from gegs.data.threedmatch import LogEntry, write_gt_log
+    from gegs.geometry.se3 import invert
+    from gegs.train import sources
+
+    p = load_pair(shared_data / "pairs" / "7scenes_redkitchen_f0008_f0057.npz")
+    scene = tmp_path / "c3dm" / "kitchen"
+    scene.mkdir(parents=True)
+    for k, c in enumerate((p.tgt, p.src)):
+        np.save(scene / f"cloud_bin_{k}.npy", np.concatenate([c.xyz, c.rgb], 1).astype(np.float32))
+    # gt.log "i j n": the matrix maps cloud_bin_j into cloud_bin_i's frame
+    write_gt_log(scene / "gt.log", [LogEntry(0, 1, 2, p.T_gt)])
+    from gegs.config import RegistrationConfig
+
+    ss = sources.threedmatch(tmp_path / "c3dm", RegistrationConfig(), cache=str(tmp_path / "cache"), workers=1)
+    assert len(ss.scans) == 2 and ss.pairs.tolist() == [[0, 1]]
+    assert np.allclose(ss.T[0], p.T_gt, atol=1e-5)
+    assert ss.overlap[0] > 0.5  # the pair overlaps ~79% under its ground truth
+    assert not np.allclose(ss.T[0], invert(p.T_gt), atol=1e-3)
+
+
+@pytest.mark.shared_data
+def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
+    from gegs.config import RegistrationConfig
+    from gegs.data.pairs import load_pair
+    from gegs.pipeline import Pipeline
+    from gegs.train.checkpoint import SHIPPED, load
+
+    assert SHIPPED.is_file() and SHIPPED.stat().st_size < 25e6
+    ck = load(SHIPPED)
+    assert "val" in ck["meta"] and ck["model_config"]["lora_rank"] == 0
+    cfg = RegistrationConfig.from_dict({"matcher": "learned", "fine": {"enabled": False}})
+    events = []
+    res = Pipeline(cfg, observers=[events.append]).run(load_pair(shared_data / "pairs" / "7scenes_redkitchen_f0008_f0057.npz"))
+    assert res.success and res.metrics["rre_deg"] < 5 and res.metrics["rte_m"] < 0.1
+    att = [e for e in events if type(e).__name__ == "Attention"]
+    assert {(a.kind, a.side) for a in att} >= {("self", "src"), ("self", "tgt"), ("cross", "src"), ("cross", "tgt")}
+    # the CLI takes it too, on a fresh process
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "gegs.cli", "register",
+                        str(shared_data / "pairs" / "icl_lr1_f0000_f0004_clean.npz"), "--matcher", "learned",
+                        "--no-fine", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["metrics"]["rre_deg"] < 5
