@@ -90,6 +90,18 @@ def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
     assert res.success and res.metrics["rre_deg"] < 5 and res.metrics["rte_m"] < 0.1
     att = [e for e in events if type(e).__name__ == "Attention"]
     assert {(a.kind, a.side) for a in att} >= {("self", "src"), ("self", "tgt"), ("cross", "src"), ("cross", "tgt")}
+    # the debugger's attention dropdown lists every layer of both sides, plus the match scores
+    from app.viser_scene import JobScene
+
+    sc = JobScene("learned")
+    try:
+        for e in events:
+            sc(e)
+        opts = list(sc.att_sel.options)
+        assert len(opts) == len(att) and "superpoint match scores" in opts[0]
+        assert any(o.startswith("cross attention, layer 1") for o in opts)
+    finally:
+        sc.close()
     # the CLI takes it too, on a fresh process
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, "-m", "gegs.cli", "register",

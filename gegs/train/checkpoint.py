@@ -61,3 +61,19 @@ def load_model(path: str | Path | None = None, device: str = "cpu"):
         raise InputError(path or SHIPPED, "checkpoint does not fit its model config",
                          expected="matching parameter names", got=f"missing {missing[:3]}, unexpected {unexpected[:3]}")
     return net.to(device).eval(), mcfg, ck.get("meta", {})
+
+
+def export(src: str | Path, dst: str | Path = SHIPPED, extra_meta: dict | None = None) -> Path:
+    """Write the slim inference checkpoint of ``src`` (a ``best.pt``) to ``dst``: LoRA adapters folded
+    into their base weights (``lora_rank`` 0), no optimizer state. The shipped file is made this way."""
+    from gegs.model.gegs_pcr import build_model
+    from gegs.model.lora import merge_lora
+
+    ck = load(src)
+    mcfg = model_config_from(ck["model_config"])
+    net = build_model(mcfg)
+    net.load_state_dict(ck["model"])
+    merge_lora(net)
+    mcfg = dataclasses.replace(mcfg, lora_rank=0, weights="")
+    meta = {**ck.get("meta", {}), **(extra_meta or {}), "exported_from": str(src)}
+    return save(dst, {"model": net.state_dict(), "model_config": dataclasses.asdict(mcfg), "meta": meta})
