@@ -37,7 +37,7 @@ print(json.dumps(out))
 
 def run(cmd: list[str], env: dict) -> float:
     t = time.perf_counter()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=env["PYTHONPATH"])
     if r.returncode not in (0, 3):
         raise RuntimeError(f"{cmd}: {r.stderr[-500:]}")
     return time.perf_counter() - t
@@ -52,6 +52,10 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp()) / "before"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tmp), args.before], check=True,
                    capture_output=True)
+    for v, path in (("before", tmp), ("after", ROOT)):  # which code each variant really imports
+        r = subprocess.run([sys.executable, "-c", "import gegs; print(gegs.__file__)"], capture_output=True,
+                           text=True, cwd=path, env=dict(os.environ, PYTHONPATH=str(path)))
+        print(f"{v}: {r.stdout.strip()}")
     try:
         variants = {"before": dict(os.environ, PYTHONPATH=str(tmp)), "after": dict(os.environ, PYTHONPATH=str(ROOT))}
         cli = [sys.executable, "-c", "import sys; from gegs.cli import main; sys.exit(main())"]
@@ -64,7 +68,8 @@ def main() -> int:
                     walls[v][c].append(run(cli + a, env))
         stages = {}
         for v, env in variants.items():
-            r = subprocess.run([sys.executable, "-c", STAGES, args.pair], env=env, capture_output=True, text=True)
+            r = subprocess.run([sys.executable, "-c", STAGES, args.pair], env=env, capture_output=True, text=True,
+                               cwd=env["PYTHONPATH"])  # python -c puts the cwd first on sys.path
             stages[v] = json.loads(r.stdout.strip().splitlines()[-1])
         print(f"| command (cold process, median of {args.repeats}) | before s | after s |")
         print("|---|---|---|")

@@ -26,7 +26,8 @@ import numpy as np
 from gegs import metrics
 from gegs.types import Pair
 
-METHODS = ("gegs", "gegs_ransac", "gegs_no_gaussian", "fpfh_ransac", "gegs_fine", "gegs_fine_geo",
+METHODS = ("gegs", "gegs_fpfh", "gegs_learned", "gegs_ransac", "gegs_no_gaussian", "fpfh_ransac", "gegs_fine",
+           "gegs_fine_geo",
            "gegs_colored_icp")
 
 
@@ -57,7 +58,11 @@ def _runner(method: str, config: dict | None = None) -> Callable[[Pair], tuple[n
 
     cfg = RegistrationConfig.from_dict(config)
     cfg.fine.enabled = False  # the coarse methods compare the coarse stage alone
-    if method == "gegs_ransac":
+    if method == "gegs_fpfh":
+        cfg.matcher = "fpfh"
+    elif method == "gegs_learned":
+        cfg.matcher = "learned"
+    elif method == "gegs_ransac":
         cfg.coarse = "ransac"
     elif method == "gegs_no_gaussian":
         cfg.gaussian_registration.enabled = False

@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="GeGS vs Open3D baselines on the same pairs (RR, RRE, RTE, time)")
     s.add_argument("pairs", nargs="*", metavar="PAIR.npz", help="pairs with ground truth (default: 7-Scenes)")
     s.add_argument("--methods", default="gegs,gegs_no_gaussian,fpfh_ransac",
-                   help="comma-separated: gegs, gegs_ransac, gegs_no_gaussian, fpfh_ransac")
+                   help="comma-separated: gegs (defaults), gegs_fpfh, gegs_learned, gegs_ransac, gegs_no_gaussian, fpfh_ransac")
     s.add_argument("--data", help="shared data folder (default: $GEGS_SHARED_DATA or ../shared/data)")
     s.add_argument("--min-overlap", type=float, default=0.1, help="7-Scenes: smallest overlap kept")
     s.add_argument("--limit", type=int, help="7-Scenes: evenly spaced subset of this many pairs")

@@ -268,7 +268,11 @@ class RegistrationConfig:
     """The whole pipeline's configuration (coarse stage; the fine stage adds its own block)."""
 
     device: str = _f("cpu", doc="torch device for the learned parts and rendering")
-    matcher: str = _f("fpfh", choices=("fpfh", "learned"), doc="superpoint matcher")
+    matcher: str = _f("fpfh", choices=("fpfh", "learned"),
+                      doc="superpoint matcher: 'fpfh' (training-free FPFH + color) or 'learned' (the GeGS-PCR network, "
+                          "shipped weights). Learned wins on held-out 7-Scenes pairs (59% vs 2% RR at 10-30% overlap) "
+                          "but is not the default yet: its success gate (min_inliers / min_inlier_ratio, calibrated "
+                          "for fpfh) passes unrelated clouds as registered")
     coarse: str = _f("lgr", choices=("lgr", "ransac", "none"),
                      doc="robust estimator: 'lgr' (GeoTransformer-style local-to-global) or 'ransac'; 'none' skips "
                          "the coarse stage (use with init)")

@@ -75,6 +75,8 @@ class RegistrationResult:
 
 def check_device(device: str) -> None:
     """A clear error for a device this machine does not have (instead of a failure mid-run)."""
+    if device == "cpu":  # always there; and importing torch (1.3 s) is not needed for the fpfh coarse stage
+        return
     import torch
 
     try:

@@ -44,7 +44,8 @@ def test_errors_are_one_clear_line(tmp_path):
     garbage = tmp_path / "garbage.ply"
     garbage.write_bytes(b"\x00\x01 not a ply at all" * 10)
     assert_one_line_error(run("register", garbage, garbage), "garbage.ply")
-    assert_one_line_error(run("register", tmp_path / "a.ply", "--matcher", "learned"), "not available yet")
+    assert_one_line_error(run("register", tmp_path / "a.ply", "--matcher", "learned", "--weights",
+                              tmp_path / "missing.pt"), "model.weights", "missing.pt", "no such checkpoint")
 
 
 def test_register_two_clouds_and_json(shared_data, tmp_path):

@@ -160,7 +160,9 @@ def test_unknown_pair_and_bad_config_raise_at_submit_and_queue_nothing(manager, 
     with pytest.raises(ConfigError):
         manager.submit("demo", {"estimator": {"inlier_threshold": -1.0}})
     with pytest.raises(ConfigError):
-        manager.submit("demo", {"matcher": "learned"})
+        manager.submit("demo", {"matcher": "nope"})
+    with pytest.raises(ConfigError, match="model.weights"):
+        manager.submit("demo", {"matcher": "learned", "model": {"weights": str(tmp_path / "missing.pt")}})
     assert manager.list() == []
     assert list((tmp_path / "jobs").iterdir()) == []
 

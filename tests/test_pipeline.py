@@ -86,14 +86,16 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
     assert seen[-1].type == "Finished"  # a result, not a crash
 
 
-def test_coarse_none_uses_the_start_pose_and_learned_is_refused(pairs_dir):
+def test_coarse_none_uses_the_start_pose_and_bad_matchers_are_refused(pairs_dir, tmp_path):
     pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
     cfg = RegistrationConfig(coarse="none")
     res = Pipeline(cfg).run(pair, init=pair.T_gt)  # the fine stage alone, from the given start
     np.testing.assert_allclose(res.coarse_transform, pair.T_gt)
     assert res.metrics["rre_deg"] < 0.05 and res.metrics["rte_m"] < 0.002
-    with pytest.raises(ConfigError, match="not available yet"):
-        Pipeline(RegistrationConfig(matcher="learned"))
+    with pytest.raises(ConfigError, match="not one of"):
+        Pipeline(RegistrationConfig(matcher="nope"))
+    with pytest.raises(ConfigError, match="model.weights.*no such checkpoint"):
+        Pipeline(RegistrationConfig.from_dict({"matcher": "learned", "model": {"weights": str(tmp_path / "x.pt")}}))
     with pytest.raises(ConfigError, match="start pose"):
         Pipeline(cfg).run(pair)
 

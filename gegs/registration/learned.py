@@ -27,9 +27,13 @@ class LearnedMatcher:
     name = "learned"
 
     def __init__(self, mcfg, sp_voxel: float, device: str = "cpu") -> None:
+        from gegs.errors import ConfigError, InputError
         from gegs.train.checkpoint import load_model
 
-        self.net, self.mcfg, self.meta = load_model(mcfg.weights or None, device)
+        try:
+            self.net, self.mcfg, self.meta = load_model(mcfg.weights or None, device)
+        except InputError as e:  # a config names the weights: say which field
+            raise ConfigError(f"config model.weights: {e}") from None
         # inference-time knobs come from the user's config; the architecture from the checkpoint
         for k in ("superpoint_top_k", "max_superpoint_matches", "point_threshold", "attention_top_k"):
             setattr(self.mcfg, k, getattr(mcfg, k))
