@@ -173,7 +173,9 @@ def _fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, d: float) -> tuple
         return 0.0, 0.0
     from scipy.spatial import cKDTree
 
-    moved = src @ T[:3, :3].T + T[:3, 3]
+    from gegs.geometry.se3 import apply
+
+    moved = apply(T, src)
     dist, _ = cKDTree(tgt).query(moved, k=1, distance_upper_bound=d)
     hit = dist < d
     n = int(hit.sum())

@@ -44,7 +44,7 @@ class LiteBackbone(nn.Module):
                  use_color_encoder: bool = True, last_color: str = "raw") -> None:
         super().__init__()
         self.geo = mlp(33, point_dim, point_dim)
-        self.use_color, self.use_color_encoder, self.last_color = use_color, use_color_encoder, last_color
+        self.use_color, self.last_color = use_color, last_color
         self.color = ColorEncoder(color_dim) if use_color_encoder else None
         self.fuse = ColorFusion()
         cdim = color_dim if use_color_encoder else 3

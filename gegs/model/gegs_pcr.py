@@ -65,7 +65,7 @@ class GeGSPCR(nn.Module):
                  gs_topk: int = 3, gs_encoder: str = "invariant", last_color: str = "raw", lora_rank: int = 0,
                  lora_alpha: float = 8.0, sinkhorn_iterations: int = 20, use_color: bool = True,
                  use_color_encoder: bool = True, use_3dgs: bool = True, use_geo_3dgs: bool = True,
-                 kpconv_voxel: float = 0.05) -> None:
+                 kpconv_voxel: float = 0.025) -> None:
         super().__init__()
         self.backbone_kind = backbone
         if backbone == "kpconv":

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from gegs.geometry.color import convert, rgb_to_hsv
+from gegs.geometry.se3 import apply
 from gegs.geometry.subsample import partition
 
 
@@ -131,17 +132,14 @@ def scan_features(sc, *, point_voxel: float, patch_size: int) -> ScanFeatures:
 
 def side_inputs(f: ScanFeatures, *, sp_voxel: float, color_space: str = "hsv", use_color: bool = True,
                 A: np.ndarray | None = None, rgb: np.ndarray | None = None, sp_rgb: np.ndarray | None = None,
-                backbone: str = "lite", kpconv_voxel: float = 0.05, patch_size: int = 32) -> SideInputs:
+                backbone: str = "lite", kpconv_voxel: float = 0.025, patch_size: int = 32) -> SideInputs:
     """Tensors for the network from cached features, the scan moved by ``A`` (4x4, optional) and its
     colors replaced by ``rgb`` / ``sp_rgb`` (optional)."""
     points, dense, sp_xyz, sp_cov = f.points, f.dense, f.sp_xyz, f.sp_cov
     if A is not None:
         A = np.asarray(A, dtype=np.float64)
-        R, t = A[:3, :3], A[:3, 3]
-        points = (points @ R.T + t).astype(np.float32)
-        dense = (dense @ R.T + t).astype(np.float32)
-        sp_xyz = (sp_xyz @ R.T + t).astype(np.float32)
-        sp_cov = (R @ sp_cov @ R.T).astype(np.float32)
+        points, dense, sp_xyz = apply(A, points), apply(A, dense), apply(A, sp_xyz)
+        sp_cov = (A[:3, :3] @ sp_cov @ A[:3, :3].T).astype(np.float32)
     rgb = f.rgb if rgb is None else rgb
     sp_rgb = f.sp_rgb if sp_rgb is None else sp_rgb
     if not (use_color and f.has_color):
@@ -153,13 +151,13 @@ def side_inputs(f: ScanFeatures, *, sp_voxel: float, color_space: str = "hsv", u
 
         level0, _, _ = grid_subsample(dense, None, kpconv_voxel)  # build_pyramid expects points at its voxel
         pyramid = build_pyramid(level0, sp_xyz, kpconv_voxel, num_stages=4)
+        from scipy.spatial import cKDTree
+
+        nn = cKDTree(points).query(pyramid.points[1].numpy())[1]  # features of the nearest lite-level point
+        fpfh, rgb = fpfh[nn], rgb[nn]
         points = pyramid.points[1].numpy()
         part = partition(points, sp_xyz, patch_size)
         patches, assign = part.patches, part.assign
-        from scipy.spatial import cKDTree
-
-        nn = cKDTree(f.points if A is None else (f.points @ A[:3, :3].T + A[:3, 3])).query(points)[1]
-        fpfh, rgb = fpfh[nn], rgb[nn]
     t = lambda a, dt=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
     patches = np.asarray(patches, dtype=np.int64)
     return SideInputs(

@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
+from gegs.geometry.se3 import apply
+
 
 def _patch_fraction(a: np.ndarray, a_assign: np.ndarray, ka: int, b: np.ndarray, b_assign: np.ndarray, kb: int,
                     radius: float) -> np.ndarray:
@@ -28,8 +30,7 @@ def patch_overlaps(src_xyz: np.ndarray, src_assign: np.ndarray, ks: int, tgt_xyz
     """(Ks, Kt) overlap of superpoint patches under ``T`` (src -> tgt): the mean of the fraction of
     patch i's points with their nearest target point (within ``radius``) in patch j, and the same
     from j's side. Points: a dense level, each point's superpoint in ``*_assign``."""
-    T = np.asarray(T, dtype=np.float64)
-    s = np.asarray(src_xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    s = apply(T, np.asarray(src_xyz, dtype=np.float64))
     t = np.asarray(tgt_xyz, dtype=np.float64)
     o = _patch_fraction(s, src_assign, ks, t, tgt_assign, kt, radius)
     o += _patch_fraction(t, tgt_assign, kt, s, src_assign, ks, radius).T

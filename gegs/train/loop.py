@@ -135,7 +135,7 @@ def validate(net: GeGSPCR, val: ScanSet, keep: np.ndarray, cfg: TrainConfig, reg
         P = s.src.points[mo.src_idx].numpy()
         Q = s.tgt.points[mo.tgt_idx].numpy()
         T = s.T.numpy().astype(np.float64)
-        ir = float(np.mean(np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1) < metrics.IR_THRESHOLD)) if len(P) else 0.0
+        ir = metrics.inlier_ratio(P, Q, T)
         success = False
         if len(P) >= 3:
             est = lgr(P, Q, mo.scores.numpy(), mo.group.numpy(), tau=e.inlier_threshold, rounds=e.refine_iterations,

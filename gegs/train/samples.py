@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gegs.geometry.se3 import invert, make_T, random_rotation
+from gegs.geometry.se3 import apply, invert, make_T, random_rotation
 from gegs.model.inputs import ScanFeatures, SideInputs, side_inputs
 from gegs.model.losses import patch_overlaps
 
@@ -71,7 +71,7 @@ def crop_pair(src: ScanFeatures, tgt: ScanFeatures, T: np.ndarray, cap: int, rng
         return src, tgt
     from scipy.spatial import cKDTree
 
-    s_in_t = src.sp_xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    s_in_t = apply(T, src.sp_xyz.astype(np.float64))
     tree_t = cKDTree(tgt.sp_xyz)
     d, _ = tree_t.query(s_in_t, k=1)
     cand = np.nonzero(d < 0.2)[0]

@@ -103,12 +103,11 @@ def _map(fn, items, workers: int):
         return pool.map(fn, items, chunksize=max(1, len(items) // (4 * workers)))
 
 
-def _min_overlap(a: np.ndarray, b: np.ndarray, T: np.ndarray, radius: float = 0.0375) -> float:
-    from gegs.geometry.neighbors import overlap_fraction
+def _min_overlap(a: np.ndarray, b: np.ndarray, T: np.ndarray) -> float:
+    """3DMatch-convention overlap (smaller side) of clouds already at the 2.5 cm level."""
+    from gegs.geometry.neighbors import overlap_ratio
 
-    T = np.asarray(T, dtype=np.float64)
-    a2 = a.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    return min(overlap_fraction(a2, b, radius), overlap_fraction(b, a2, radius))
+    return min(overlap_ratio(a, b, T, voxel=None))
 
 
 # ----------------------------------------------------------------------------------- RGB-D frames
