@@ -42,7 +42,7 @@ import numpy as np
 from gegs.config import RegistrationConfig
 from gegs.errors import GegsError
 from gegs.events import Event, RefineStep, jsonable
-from gegs.pipeline import Cancelled, Pipeline
+from gegs.pipeline import Cancelled, Pipeline, check_config
 from gegs.types import Pair
 
 log = logging.getLogger(__name__)
@@ -336,7 +336,8 @@ class JobManager:
         if self._closed:
             raise RuntimeError("the job manager is shut down")
         config = dict(config or {})
-        Pipeline(RegistrationConfig.from_dict(config))  # ConfigError: bad keys/values/device/matcher
+        # ConfigError for bad keys/values/device/matcher; no warm-up here: the request must answer at once
+        check_config(RegistrationConfig.from_dict(config))
         pair = self.pair_loader(pair_id)
         job = self.store.create(pair_id, config)
         self._enqueue(job, pair)

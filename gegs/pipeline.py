@@ -18,6 +18,7 @@ import threading
 import time
 import uuid
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,19 @@ def check_device(device: str) -> None:
         raise ConfigError(f"config device: {device!r}: only cpu and cuda are supported")
 
 
+def check_config(config: RegistrationConfig) -> RegistrationConfig:
+    """Everything that can be said about ``config`` without running anything: field values, the
+    device, a named weights file. Cheap (no imports, no warm-up), so a server can answer a bad
+    request at once; :class:`Pipeline` calls it too. Raises ``ConfigError``."""
+    cfg = config.validate()
+    check_device(cfg.device)
+    if cfg.matcher not in ("fpfh", "learned"):
+        raise ConfigError(f"unknown matcher {cfg.matcher!r} (expected fpfh or learned)")
+    if cfg.matcher == "learned" and cfg.model.weights and not Path(cfg.model.weights).is_file():
+        raise ConfigError(f"config model.weights: {cfg.model.weights!r}: no such checkpoint file")
+    return cfg
+
+
 def make_matcher(cfg: RegistrationConfig):
     if cfg.matcher == "fpfh":
         return FPFHMatcher(cfg.fpfh)
@@ -104,8 +118,7 @@ class Pipeline:
     """Runs registrations with one config and a set of observers."""
 
     def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
-        self.config = (config or RegistrationConfig()).validate()
-        check_device(self.config.device)
+        self.config = check_config(config or RegistrationConfig())
         self.emit = Dispatcher(observers)
         from gegs.warmup import warm_up
 
