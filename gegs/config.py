@@ -74,6 +74,14 @@ class EstimatorConfig:
     ransac_iterations: int = _f(50_000, range=(100, 1_000_000), doc="RANSAC samples (the paper's RANSAC-50k)")
     min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
     min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")
+    # The two below are calibrated on 7-Scenes pairs with and without overlap by benchmarks/success_gate.py
+    # (both matchers): inliers within one or a few patch pairs agree with *some* pose on unrelated clouds,
+    # and walls/floors of unrelated rooms overlap by chance up to ~0.3 at this cell size.
+    min_inlier_patches: int = _f(28, range=(0, 1000),
+                                 doc="... or inliers from fewer superpoint patch pairs than this (0 = off)")
+    min_overlap: float = _f(0.3, range=(0.0, 1.0),
+                            doc="... or a pose that puts less than this fraction of the source on the target's "
+                                "surface (the verifier's score at verify_cell; 0 = off)")
     seed: int = _f(0, doc="random seed of the sampling estimators")
 
 
@@ -268,11 +276,10 @@ class RegistrationConfig:
     """The whole pipeline's configuration (coarse stage; the fine stage adds its own block)."""
 
     device: str = _f("cpu", doc="torch device for the learned parts and rendering")
-    matcher: str = _f("fpfh", choices=("fpfh", "learned"),
-                      doc="superpoint matcher: 'fpfh' (training-free FPFH + color) or 'learned' (the GeGS-PCR network, "
-                          "shipped weights). Learned wins on held-out 7-Scenes pairs (59% vs 2% RR at 10-30% overlap) "
-                          "but is not the default yet: its success gate (min_inliers / min_inlier_ratio, calibrated "
-                          "for fpfh) passes unrelated clouds as registered")
+    matcher: str = _f("learned", choices=("fpfh", "learned"),
+                      doc="superpoint matcher: 'learned' (the GeGS-PCR network, shipped weights; on held-out 7-Scenes "
+                          "pairs at 10-30% overlap it registers 59% against 2%) or 'fpfh' (training-free FPFH + "
+                          "color: no torch, 4x faster matching)")
     coarse: str = _f("lgr", choices=("lgr", "ransac", "none"),
                      doc="robust estimator: 'lgr' (GeoTransformer-style local-to-global) or 'ransac'; 'none' skips "
                          "the coarse stage (use with init)")

@@ -204,7 +204,8 @@ class Pipeline:
         # 4. Gaussian superpoint registration (eq. 6-9)
         details: dict[str, Any] = {"n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
                                    "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
-                                   "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap}
+                                   "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap,
+                                   "inlier_patches": _inlier_patches(m.group, est.inliers)}
         T_coarse = est.T
         if cfg.gaussian_registration.enabled and est.n_inliers >= 3:
             T_coarse = self._gaussian_registration(src, tgt, est, verify, details)
@@ -212,7 +213,7 @@ class Pipeline:
                                  inlier_ratio=est.inlier_ratio))
             t = lap("gaussian_registration", t)
 
-        ok, reason = self._success(est)
+        ok, reason = self._success(est, details["inlier_patches"])
         result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
                                     est.method, timings, [], {}, details)
         if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
@@ -303,7 +304,9 @@ class Pipeline:
         return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
                    seeds=e.compatibility_seeds, verify=verify, agreement_weight=e.agreement_weight)
 
-    def _success(self, est: Estimate) -> tuple[bool, str]:
+    def _success(self, est: Estimate, patches: int) -> tuple[bool, str]:
+        """Whether the coarse pose can be trusted, read from the match evidence alone (no ground truth);
+        the thresholds' calibration: ``benchmarks/success_gate.py``."""
         e = self.config.estimator
         if est.n_inliers < e.min_inliers:
             return False, (f"too few inliers: {est.n_inliers} correspondences agree with the best pose "
@@ -311,7 +314,15 @@ class Pipeline:
         if est.inlier_ratio < e.min_inlier_ratio:
             return False, (f"too few inliers: {est.inlier_ratio:.1%} of correspondences agree with the best "
                            f"pose (need {e.min_inlier_ratio:.0%}); the clouds may not overlap")
-        return True, f"{est.n_inliers} inlier correspondences ({est.inlier_ratio:.1%})"
+        if patches < e.min_inlier_patches:
+            return False, (f"inliers from too few places: the {est.n_inliers} inlier correspondences lie in "
+                           f"{patches} superpoint patch pairs (need {e.min_inlier_patches}); the clouds may "
+                           f"not overlap")
+        if est.overlap is not None and est.overlap < e.min_overlap:
+            return False, (f"too little overlap: the best pose puts {est.overlap:.0%} of the source on the "
+                           f"target's surface (need {e.min_overlap:.0%}); the clouds may not overlap")
+        return True, (f"{est.n_inliers} inlier correspondences ({est.inlier_ratio:.1%}) in {patches} patch pairs"
+                      + (f", {est.overlap:.0%} of the source on the target" if est.overlap is not None else ""))
 
     @staticmethod
     def _with_metrics(result: RegistrationResult, pair: Pair) -> RegistrationResult:
@@ -324,6 +335,13 @@ class Pipeline:
 def register(pair: Pair, config: RegistrationConfig | None = None, observers=(), **kw) -> RegistrationResult:
     """One-shot convenience: ``Pipeline(config, observers).run(pair, **kw)``."""
     return Pipeline(config, observers).run(pair, **kw)
+
+
+def _inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:
+    """How many superpoint matches (patch pairs) the inlier correspondences come from. Matches inside
+    one patch pair agree with *some* pose almost always; agreement across many patches is evidence."""
+    g = np.asarray(group)[np.asarray(inliers, dtype=bool)]
+    return int(len(np.unique(g[g >= 0])))
 
 
 def _residual(T, P, Q):

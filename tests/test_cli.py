@@ -89,7 +89,7 @@ def test_register_reports_failure_on_unrelated_clouds(shared_data, tmp_path):
     np.save(t, np.c_[b["tgt_xyz"], b["tgt_rgb"]])
     p = run("register", s, t)
     assert p.returncode == 3, p.stderr  # ran, but found no trustworthy pose
-    assert "too few inliers" in p.stderr
+    assert "may not overlap" in p.stderr
 
 
 def test_synth_writes_a_loadable_pair(tmp_path):

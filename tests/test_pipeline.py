@@ -82,7 +82,7 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
     seen = []
     res = Pipeline(observers=[seen.append]).run(Pair(a.src, b.tgt, None, {}, "unrelated"))
     assert not res.success
-    assert "too few inliers" in res.reason
+    assert "may not overlap" in res.reason
     assert seen[-1].type == "Finished"  # a result, not a crash
 
 

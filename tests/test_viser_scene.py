@@ -56,10 +56,11 @@ def test_scene_holds_the_run(run_events):
         from gegs.events import Attention
 
         k = len(sc._sp["tgt"])
-        sc(Attention(layer=2, kind="self", side="tgt", query_idx=np.array([5, 9]),
+        n_maps = len(sc.att_sel.options)
+        sc(Attention(layer=9, kind="self", side="tgt", query_idx=np.array([5, 9]),
                      key_idx=np.array([[1, 2, 3], [4, 5, 6]]) % k, weights=np.array([[0.5, 0.3, 0.2]] * 2)))
-        assert len(sc.att_sel.options) == 2 and not sc.att_sel.disabled
-        sc.att_sel.value = "self attention, layer 2 (tgt queries)"
+        assert len(sc.att_sel.options) == n_maps + 1 and not sc.att_sel.disabled
+        sc.att_sel.value = "self attention, layer 9 (tgt queries)"
         sc.query.value = 9
         sc._draw_attention()
         assert sc._md_att.content.startswith("superpoint 9 -> tgt superpoints 4 (0.500)")
