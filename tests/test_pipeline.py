@@ -86,6 +86,19 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
     assert seen[-1].type == "Finished"  # a result, not a crash
 
 
+def test_each_part_of_the_success_gate_can_refuse_a_pose(pairs_dir):
+    pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
+    base = {"fine": {"enabled": False}}
+    res = Pipeline(RegistrationConfig.from_dict(base)).run(pair)
+    assert res.success and res.details["inlier_patches"] >= 28 and res.details["overlap_score"] >= 0.3
+    patches = res.details["inlier_patches"]
+    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {"min_inlier_patches": patches + 1}})).run(pair)
+    assert not strict.success and f"lie in {patches} superpoint patch pairs (need {patches + 1})" in strict.reason
+    np.testing.assert_allclose(strict.transform, res.transform)  # the pose is still reported
+    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {"min_overlap": 1.0}})).run(pair)
+    assert not strict.success and "too little overlap" in strict.reason
+
+
 def test_coarse_none_uses_the_start_pose_and_bad_matchers_are_refused(pairs_dir, tmp_path):
     pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
     cfg = RegistrationConfig(coarse="none")
