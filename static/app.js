@@ -51,6 +51,8 @@ function runConfig() {
   if (!$("#opt-fine").checked) cfg.fine = Object.assign({}, cfg.fine, { enabled: false });
   const coarse = $("#opt-coarse").value;
   if (coarse) cfg.coarse = coarse;
+  const matcher = $("#opt-matcher").value;
+  if (matcher) cfg.matcher = matcher;
   return cfg;
 }
 

@@ -187,6 +187,7 @@ def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
 
     page.click("#run-options summary")
     page.uncheck("#opt-fine")
+    page.select_option("#opt-matcher", "fpfh")  # the training-free matcher: the model switched off
     row.locator("button.run").click()
     page.wait_for_url("**/?job=*", timeout=30_000)
     new_job = page.url.split("job=")[1]
@@ -195,6 +196,7 @@ def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
     assert page.inner_text("#job-status") == "done", page.inner_text("#job-error")
     job = httpx.get(f"{base}/api/jobs/{new_job}").json()
     assert job["config"]["fine"]["enabled"] is False and job["pair_id"] == pair_id
+    assert job["config"]["matcher"] == "fpfh"
     assert page.locator(f"#jobs li[data-job='{new_job}']").count() == 1
 
     href = page.get_attribute("#link-rerun-file", "href")
