@@ -249,6 +249,8 @@ class JobScene:
 
     def _on_CoarsePose(self, ev: CoarsePose) -> None:
         label = {"gaussian": "coarse (Gaussian registration, eq. 6-9)"}.get(ev.method, f"coarse ({ev.method})")
+        if ev.kept is False:  # shown as what happened: the step ran, its pose was not kept
+            label += " - not kept (no tighter than its seed; seed pose shown)"
         self._add_step(Step(f"{label}: {ev.n_inliers} inliers", np.asarray(ev.T, np.float64)))
 
     def _on_RenderViews(self, ev: RenderViews) -> None:

@@ -107,6 +107,12 @@ class GaussianRegistrationConfig:
     max_iterations: int = _f(10, range=(1, 500), doc="iterations of eq. 6-9")
     tolerance: float = _f(1e-4, range=(0.0, 1.0), doc="stop when the update's rotation (rad) + translation (m) is below")
     max_correction_deg: float = _f(10.0, range=(0.0, 180.0), doc="reject a refinement that rotates the seed more than this")
+    judge_tau: float = _f(2.0, range=(0.5, 10.0),
+                          doc="keep the refinement when its truncated point-to-plane residual (tau = this x "
+                              "preprocess.voxel) is no larger than the seed's (verify.SurfaceResidual)")
+    judge_color_tolerance: float = _f(0.02, range=(0.0, 1.0),
+                                      doc="... and its color residual at most this fraction above the seed's "
+                                          "(point-to-plane is blind to slides along a plane; color is not)")
 
 
 @dataclass
@@ -280,6 +286,9 @@ class RegistrationConfig:
                       doc="superpoint matcher: 'learned' (the GeGS-PCR network, shipped weights; on held-out 7-Scenes "
                           "pairs at 10-30% overlap it registers 59% against 2%) or 'fpfh' (training-free FPFH + "
                           "color: no torch, 4x faster matching)")
+    matcher_fallback: bool = _f(True, doc="learned matcher: when its pose fails the success gate, match again with "
+                                          "the training-free one and keep that if it passes (details.matcher says "
+                                          "which); the network has seen one real scene, FPFH generalizes differently")
     coarse: str = _f("lgr", choices=("lgr", "ransac", "none"),
                      doc="robust estimator: 'lgr' (GeoTransformer-style local-to-global) or 'ransac'; 'none' skips "
                          "the coarse stage (use with init)")

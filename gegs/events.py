@@ -117,6 +117,7 @@ class CoarsePose(Event):
     n_inliers: int
     inlier_ratio: float
     stage: str = "coarse"
+    kept: bool | None = None  # 'gaussian' only: False when eq. 6-9 did not tighten the fit (T is then the seed's)
 
 
 @dataclass(frozen=True, kw_only=True)

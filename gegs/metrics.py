@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gegs.geometry.se3 import invert, quat_from_R
+from gegs.geometry.se3 import apply, invert, quat_from_R
 
 INDOOR_RMSE_THRESHOLD = 0.2  # m, eq. 28
 RRE_THRESHOLD_DEG = 15.0  # tables' convention
@@ -240,4 +240,4 @@ def summarize(per_pair: Sequence[PoseMetrics]) -> dict:
 
 def _apply(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
-    return np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    return apply(T, np.asarray(xyz, dtype=np.float64))

@@ -39,11 +39,12 @@ from gegs.events import (
     RenderViews,
     SuperpointGaussians,
 )
+from gegs.geometry.se3 import apply
 from gegs.registration.estimators import Estimate, lgr, ransac
 from gegs.registration.gaussian_reg import gaussian_registration
 from gegs.registration.matching import FPFHMatcher
 from gegs.registration.superpoints import SuperpointCloud, build_superpoints
-from gegs.registration.verify import OverlapVerifier
+from gegs.registration.verify import OverlapVerifier, SurfaceResidual
 from gegs.types import Pair
 
 
@@ -124,6 +125,8 @@ class Pipeline:
 
         t0 = time.perf_counter()
         self.matcher = make_matcher(self.config)  # a learned matcher loads its weights here
+        self.fallback = (FPFHMatcher(self.config.fpfh) if self.config.matcher == "learned"
+                         and self.config.matcher_fallback else None)
         self._startup = time.perf_counter() - t0 + warm_up(self.config.fine.enabled, self.config.device)
 
     def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,
@@ -187,33 +190,36 @@ class Pipeline:
         src, tgt = sides["src"], sides["tgt"]
 
         # 2. superpoint matching, then point matching inside matched patches
-        m, ds, dt = self.matcher(src, tgt)
-        t = lap("matching", t)
-        self._emit_matches(rid, pair, src, tgt, m)
-        check()
-
         # 3. robust hypothesis (LGR | RANSAC), ranked by the overlap it creates
         e = cfg.estimator
         verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
-        est = self._estimate(m, verify)
-        t = lap("estimator", t)
+        m, est, patches, t = self._match(self.matcher, src, tgt, verify, lap, t)
+        ok, reason = self._success(est, patches)
+        used = cfg.matcher
+        if not ok and self.fallback is not None:  # the learned evidence is too thin: the training-free matcher tries
+            check()
+            m2, est2, patches2, t = self._match(self.fallback, src, tgt, verify, lap, t)
+            ok2, reason2 = self._success(est2, patches2)
+            if ok2:
+                m, est, patches, used = m2, est2, patches2, "fpfh"
+                ok, reason = ok2, f"{reason2} (training-free matcher; the learned one: {reason})"
+        self._emit_matches(rid, pair, src, tgt, m)
         self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
         check()
 
         # 4. Gaussian superpoint registration (eq. 6-9)
-        details: dict[str, Any] = {"n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
+        details: dict[str, Any] = {"matcher": used, "n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
                                    "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
                                    "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap,
-                                   "inlier_patches": _inlier_patches(m.group, est.inliers)}
+                                   "inlier_patches": patches}
         T_coarse = est.T
         if cfg.gaussian_registration.enabled and est.n_inliers >= 3:
-            T_coarse = self._gaussian_registration(src, tgt, est, verify, details)
+            T_coarse, kept = self._gaussian_registration(src, tgt, est, details)
             self.emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
-                                 inlier_ratio=est.inlier_ratio))
+                                 inlier_ratio=est.inlier_ratio, kept=kept))
             t = lap("gaussian_registration", t)
 
-        ok, reason = self._success(est, details["inlier_patches"])
         result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
                                     est.method, timings, [], {}, details)
         if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
@@ -221,6 +227,15 @@ class Pipeline:
         timings["total"] = time.perf_counter() - t_start
         self._startup_timing(timings)
         return self._with_metrics(result, pair)
+
+    def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, lap, t: float):
+        """One matcher's correspondences and the estimator's pose on them: (matches, estimate, inlier
+        patch pairs, lap time)."""
+        m = matcher(src, tgt)[0]
+        t = lap("matching", t)
+        est = self._estimate(m, verify)
+        t = lap("estimator", t)
+        return m, est, _inlier_patches(m.group, est.inliers), t
 
     def _startup_timing(self, timings: dict[str, float]) -> None:
         """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
@@ -246,10 +261,12 @@ class Pipeline:
         self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
                                   src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
 
-    def _gaussian_registration(self, src: SuperpointCloud, tgt: SuperpointCloud, est: Estimate, verify,
-                               details: dict[str, Any]) -> np.ndarray:
-        """Eq. 6-9 from the estimator's pose, kept only when the refined pose overlaps the target at
-        least as well (by the same verifier that ranked the hypotheses)."""
+    def _gaussian_registration(self, src: SuperpointCloud, tgt: SuperpointCloud, est: Estimate,
+                               details: dict[str, Any]) -> tuple[np.ndarray, bool]:
+        """Eq. 6-9 from the estimator's pose; the refined pose is kept when it lays the source on the
+        target's surface at least as tightly and its colors agree about as well (:class:`SurfaceResidual`,
+        a precision-sensitive judge: the hypothesis ranking's overlap score saturates for any good pose).
+        Returns (pose, kept)."""
         cfg = self.config
         gr = cfg.gaussian_registration
         g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
@@ -257,13 +274,14 @@ class Pipeline:
                                   weighting=gr.weighting, candidates=gr.candidates,
                                   max_iterations=gr.max_iterations, tolerance=gr.tolerance,
                                   max_correction_deg=gr.max_correction_deg)
-        judge = verify or OverlapVerifier(src.xyz, tgt.xyz, cell=1.5 * cfg.preprocess.voxel)
-        f_seed, f_g = (float(f) for f in judge(np.stack([est.T, g.T])))
-        kept = g.rejected is None and f_g >= f_seed
+        judge = SurfaceResidual(src.xyz, src.rgb, tgt.xyz, tgt.rgb, tau=gr.judge_tau * cfg.preprocess.voxel)
+        (r_seed, r_g), (c_seed, c_g) = judge(np.stack([est.T, g.T]))
+        kept = bool(g.rejected is None and r_g <= r_seed and c_g <= c_seed * (1 + gr.judge_color_tolerance))
         details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
-                                            "fitness_seed": f_seed, "fitness": f_g, "kept": kept,
-                                            "rejected": g.rejected}
-        return g.T if kept else est.T
+                                            "residual_seed": float(r_seed), "residual": float(r_g),
+                                            "color_residual_seed": float(c_seed), "color_residual": float(c_g),
+                                            "kept": kept, "rejected": g.rejected}
+        return (g.T if kept else est.T), kept
 
     def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings) -> None:
         """Run the fine stage from ``result.transform``, emitting one RefineStep per iteration."""
@@ -346,4 +364,4 @@ def _inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:
 
 def _residual(T, P, Q):
     T = np.asarray(T, dtype=np.float64)
-    return np.linalg.norm(np.asarray(P, dtype=np.float64) @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
+    return np.linalg.norm(apply(T, np.asarray(P, dtype=np.float64)) - Q, axis=1)

@@ -162,8 +162,9 @@ class RerunRecorder:
         self._pose(ev.T)
         for c in self._corr.values():
             self._log_corr(c)
+        kept = " - not kept (no tighter than its seed)" if ev.kept is False else ""
         self.rec.log("log", rr.TextLog(f"coarse pose ({ev.method}): {ev.n_inliers} inliers, "
-                                       f"ratio {ev.inlier_ratio:.3f}", level=rr.TextLogLevel.INFO))
+                                       f"ratio {ev.inlier_ratio:.3f}{kept}", level=rr.TextLogLevel.INFO))
 
     def _on_RenderViews(self, ev: RenderViews) -> None:
         self._t(0)

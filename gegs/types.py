@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from gegs.errors import InputError
+from gegs.geometry.se3 import apply
 
 COLOR_RULE = ("integer colors are 0-255; float colors are [0, 1], unless some value is above 1: then the "
               "whole array is read as 0-255 (negative, NaN or > 255 values are refused)")
@@ -65,7 +66,7 @@ class PointCloud:
     def transformed(self, T: np.ndarray) -> PointCloud:
         """A copy with ``T`` (4x4) applied to the positions."""
         T = np.asarray(T, dtype=np.float64)
-        xyz = (self.xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        xyz = apply(T, self.xyz.astype(np.float64)).astype(np.float32)
         return PointCloud(xyz, None if self.rgb is None else self.rgb.copy(), self.name, list(self.warnings))
 
     @classmethod

@@ -176,7 +176,10 @@ function onEvent(type, d, seq) {
     const n = d.src_idx.shape ? d.src_idx.shape[0] : d.src_idx.length;
     const inl = Array.isArray(d.inlier_mask) ? ` (${d.inlier_mask.filter(Boolean).length} true inliers)` : "";
     text = `${n} ${d.kind} matches${inl}`;
-  } else if (type === "CoarsePose") text = `coarse pose (${d.method}): ${d.n_inliers} inliers`;
+  } else if (type === "CoarsePose") {
+    text = `coarse pose (${d.method}): ${d.n_inliers} inliers`;
+    if (d.kept === false) text += " - not kept (no tighter than its seed)";
+  }
   else if (type === "RenderViews") text = `${d.names.length} virtual cameras`;
   else if (type === "RefineStep") {
     state.losses.push({ it: d.iteration, total: d.loss_total, photo: d.loss_photo, geo: d.loss_geo });

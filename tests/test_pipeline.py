@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from gegs import events as E
+from gegs import metrics
 from gegs.config import RegistrationConfig
 from gegs.data.pairs import load_pair
 from gegs.errors import ConfigError
@@ -88,7 +89,7 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
 
 def test_each_part_of_the_success_gate_can_refuse_a_pose(pairs_dir):
     pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
-    base = {"fine": {"enabled": False}}
+    base = {"fine": {"enabled": False}, "matcher_fallback": False}  # one matcher's evidence, judged
     res = Pipeline(RegistrationConfig.from_dict(base)).run(pair)
     assert res.success and res.details["inlier_patches"] >= 28 and res.details["overlap_score"] >= 0.3
     patches = res.details["inlier_patches"]
@@ -117,3 +118,52 @@ def test_event_json_is_strict_json():
     ev = E.CoarsePose(T=np.array([[np.nan, 1.0], [np.inf, 2.0]]), method="lgr", n_inliers=3, inlier_ratio=float("nan"))
     d = json.loads(json.dumps(ev.to_json(), allow_nan=False))  # browsers reject NaN in JSON
     assert d["T"] == [[None, 1.0], [None, 2.0]] and d["inlier_ratio"] is None and d["type"] == "CoarsePose"
+
+
+def test_gaussian_registration_is_kept_where_it_tightens_the_pose(pairs_dir):
+    """Eq. 6-9 refines the estimator's pose on ICL 0->4 (1.1 deg / 3.9 cm -> < 0.2 deg / < 1 cm here);
+    the judge keeps it, and the event says so. (The hypothesis ranking's overlap score, the judge before
+    issue #10, saturates near 1 and threw this refinement away.)"""
+    pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
+    seen = []
+    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}}), observers=[seen.append]).run(pair)
+    poses = [e for e in seen if e.type == "CoarsePose"]
+    assert [p.method for p in poses] == ["lgr", "gaussian"] and poses[0].kept is None and poses[1].kept is True
+    gr = res.details["gaussian_registration"]
+    assert gr["kept"] and gr["residual"] < gr["residual_seed"]
+    seed_err = metrics.rte(poses[0].T, pair.T_gt)
+    assert metrics.rte(res.coarse_transform, pair.T_gt) < 0.5 * seed_err
+    assert metrics.rre(res.coarse_transform, pair.T_gt) < metrics.rre(poses[0].T, pair.T_gt)
+
+
+def test_surface_residual_prefers_the_truth_and_sees_a_slide_along_a_plane():
+    from gegs.data.synthetic import flat_wall_pair
+    from gegs.geometry.se3 import make_T
+    from gegs.registration.verify import SurfaceResidual
+
+    pair, _ = flat_wall_pair()
+    judge = SurfaceResidual(pair.src.xyz, pair.src.rgb, pair.tgt.xyz, pair.tgt.rgb, tau=0.05)
+    n = np.linalg.svd(pair.tgt.xyz - pair.tgt.xyz.mean(0), full_matrices=False)[2][2]  # the wall's normal
+    slide = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    slide = 0.03 * slide / np.linalg.norm(slide)
+    off = make_T(t=0.01 * n)
+    Ts = np.stack([pair.T_gt, off @ pair.T_gt, make_T(t=slide) @ pair.T_gt])
+    geo, col = judge(Ts)
+    assert geo[0] < geo[1]  # 1 cm off the plane costs geometry
+    assert abs(geo[2] - geo[0]) < 0.2 * (geo[1] - geo[0])  # a slide along it hardly does ...
+    assert col[2] > 1.2 * col[0]  # ... but its colors no longer agree
+
+
+def test_thin_learned_evidence_falls_back_to_the_training_free_matcher():
+    """Synthetic seed 9000 at 30% overlap: the shipped network's inliers span 14 patch pairs (the gate
+    needs 28), FPFH's 33. (Tied to the shipped weights: retraining may move this pair; then pick another
+    from benchmarks/fine_vs_colored_icp.py's set where details.matcher is 'fpfh'.)"""
+    from gegs.data.synthetic import make_pair
+
+    pair = make_pair(overlap=0.3, seed=9000)
+    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}})).run(pair)
+    assert res.success and res.details["matcher"] == "fpfh"
+    assert "the learned one: inliers from too few places" in res.reason
+    assert metrics.rre(res.transform, pair.T_gt) < 5 and metrics.rte(res.transform, pair.T_gt) < 0.1
+    alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False})).run(pair)
+    assert not alone.success and alone.details["matcher"] == "learned"

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gegs.geometry.se3 import apply
+
 # 3DMatch convention (NOTES.md): 2.5 cm voxel clouds, a point overlaps when a point of the other
 # cloud lies within 3.75 cm under the ground-truth pose.
 OVERLAP_VOXEL = 0.025
@@ -71,7 +73,7 @@ def overlap_ratio(
     if voxel is not None:
         src_xyz, _ = voxel_downsample(src_xyz, None, voxel)
         tgt_xyz, _ = voxel_downsample(tgt_xyz, None, voxel)
-    src_in_tgt = np.asarray(src_xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    src_in_tgt = apply(T, np.asarray(src_xyz, dtype=np.float64))
     return overlap_fraction(src_in_tgt, tgt_xyz, radius), overlap_fraction(tgt_xyz, src_in_tgt, radius)
 
 
@@ -90,3 +92,13 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     da, _ = nearest(a, b)
     db, _ = nearest(b, a)
     return float(0.5 * (da.mean() + db.mean()))
+
+
+def estimate_normals(xyz: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:
+    """Unit normals (N, 3) by Open3D's PCA over neighbours within ``radius`` (at most ``max_nn``); the
+    sign is arbitrary (point-to-plane terms do not care)."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=max_nn))
+    return np.asarray(pcd.normals, dtype=np.float64)

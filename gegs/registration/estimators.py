@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gegs.geometry.se3 import apply
+
 
 @dataclass
 class Estimate:
@@ -65,7 +67,7 @@ def kabsch_batched(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) ->
 def residuals(T: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """||T P - Q|| for hypotheses T (B, 4, 4) -> (B, N); or T (4, 4) -> (N,)."""
     if T.ndim == 2:
-        return np.linalg.norm(P @ T[:3, :3].T + T[:3, 3] - Q, axis=1)
+        return np.linalg.norm(apply(T, P) - Q, axis=1)
     X = P[None] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3] - Q[None]
     return np.sqrt((X * X).sum(2))
 

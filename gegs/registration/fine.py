@@ -55,7 +55,8 @@ from scipy.spatial import cKDTree
 
 from gegs.config import FineConfig
 from gegs.geometry.gaussians import GaussianSet
-from gegs.geometry.se3 import rotation_angle, se3_exp
+from gegs.geometry.neighbors import estimate_normals
+from gegs.geometry.se3 import apply, rotation_angle, se3_exp
 from gegs.geometry.subsample import grid_subsample
 from gegs.render.cameras import Views, overlap_points, overlap_views
 from gegs.render.rasterize import rasterize
@@ -88,11 +89,7 @@ class FineResult:
 
 # ------------------------------------------------------------------------------------- helpers
 def _normals(xyz: np.ndarray, radius: float) -> np.ndarray:
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
-    return np.asarray(pcd.normals, dtype=np.float64)
+    return estimate_normals(xyz, radius)
 
 
 def point_gaussians(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, voxel: float,
@@ -142,8 +139,8 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
 
 def _render(gs, T: np.ndarray, views: Views, device: str):
     means, covs, cols, ops = gs
-    R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
-    m = means @ R.T + t
+    R = T[:3, :3].astype(np.float32)
+    m = apply(T, means)
     c = R @ covs @ R.T
     dev = torch.device(device)
     with torch.no_grad():
@@ -158,7 +155,7 @@ def _render(gs, T: np.ndarray, views: Views, device: str):
 def geometric_terms(lv: Level, T: np.ndarray, s: FineConfig, gate: float | None = None, mutual: bool = True):
     """Point-to-plane on (mutual) nearest neighbours within ``gate`` m: (loss, H (6,6), g (6,), n_pairs)."""
     R, t = T[:3, :3], T[:3, 3]
-    x = lv.src_xyz @ R.T + t
+    x = apply(T, lv.src_xyz)
     gate = s.gate * lv.voxel if gate is None else gate
     d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
     ok = np.isfinite(d)
@@ -316,7 +313,7 @@ def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineC
     _, H, _, n = geometric_terms(lv, T, s, 3 * voxel, False)
     if n < 10:
         return 0.0
-    x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
+    x = apply(T, lv.src_xyz)
     r = float(np.linalg.norm(x - x.mean(0), axis=1).mean())
     D = np.diag([r, r, r, 1.0, 1.0, 1.0])
     e = np.linalg.eigvalsh(D @ H @ D)
@@ -339,7 +336,7 @@ def _adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual:
             T_cur = (torch.linalg.matrix_exp(_twist_matrix(xi)) @ T_base).numpy()
         # fixed correspondences for this step
         R, t = T_cur[:3, :3], T_cur[:3, 3]
-        x = lv.src_xyz @ R.T + t
+        x = apply(T_cur, lv.src_xyz)
         d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
         i = np.nonzero(np.isfinite(d))[0]
         j = j[i]
@@ -424,7 +421,7 @@ def refine(
         gate = max(s.gate * lv.voxel, s.first_gate) if li == 0 else s.gate * lv.voxel
         mutual = s.mutual_levels == "all" or (s.mutual_levels == "last" and last)
         if lv.gs_src is not None:
-            x = lv.src_xyz @ T[:3, :3].T + T[:3, 3]
+            x = apply(T, lv.src_xyz)
             ov = overlap_points(x, lv.tgt_xyz, s.gate * lv.voxel, lv.tgt_tree)
             if len(ov) >= 50:
                 nrm = lv.tgt_normals[lv.tgt_tree.query(ov, k=1, workers=-1)[1]]
