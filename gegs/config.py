@@ -130,8 +130,11 @@ class FineConfig:
                          "the rasterizer's backward, as the paper's A.1 describes (slower; for comparison)")
     adam_lr: float = _f(0.05, range=(1e-4, 10.0), doc="Adam learning rate, in level voxels per step")
     adam_steps_per_iteration: int = _f(8, range=(1, 100), doc="Adam steps per LM-iteration budget of a level")
-    levels: tuple = _f((0.08, 0.04, 0.02, 0.01), doc="voxel (m) of each coarse-to-fine level")
-    iterations: tuple = _f((10, 8, 6, 4), doc="LM iterations per level")
+    levels: tuple = _f((0.08, 0.04, 0.02),
+                       doc="voxel (m) of each coarse-to-fine level; no 1 cm level: there the point-to-plane optimum "
+                           "follows Kinect depth noise (measured from the ground truth: 7-Scenes 8->18 drifts to "
+                           "0.09 deg / 0.56 cm at 1 cm, stays at 0.000 deg / 0.09 cm at 2 cm); 1 cm is the polish's")
+    iterations: tuple = _f((10, 8, 8), doc="LM iterations per level")
     superpoints_first: bool = _f(True, doc="the first level renders the coarse stage's superpoint Gaussians")
     render_voxel_min: float = _f(0.02, range=(0.005, 1.0), doc="dense render Gaussians at least this far apart (m)")
     n_views: int = _f(4, range=(1, 6), doc="virtual cameras")
@@ -149,6 +152,16 @@ class FineConfig:
                               "(flat walls, corridors: smallest/largest eigenvalue of its normalized Hessian below "
                               "degenerate_ratio); on the real pairs here it costs ~3x and does not beat geometry alone")
     degenerate_ratio: float = _f(1e-4, range=(0.0, 1.0), doc="'auto' threshold (measured: flat wall 4e-6, rooms >= 8e-4)")
+    polish: str = _f("colored_icp", choices=("colored_icp", "none"),
+                     doc="after the levels: one scale of Open3D colored ICP, kept only when the GT-free judge says "
+                         "it tightens the fit (registration/polish.py: why, and the measurements); colorless "
+                         "clouds skip it")
+    polish_voxel: float = _f(0.01, range=(0.002, 0.2), doc="polish grid and correspondence radius (m)")
+    polish_iterations: int = _f(30, range=(1, 200), doc="polish colored-ICP iterations")
+    polish_geo_tolerance: float = _f(0.05, range=(0.0, 1.0),
+                                     doc="keep the polish when its point-to-plane residual is at most this fraction "
+                                         "above the start's ...")
+    polish_color_tolerance: float = _f(0.001, range=(0.0, 1.0), doc="... and its color residual at most this above")
     record_renders: bool = _f(False, doc="attach source/target renders of fixed views to every RefineStep event")
     record_size: int = _f(64, range=(16, 512), doc="side (px) of those renders")
     device: str = _f("cpu", doc="torch device for rendering (set from RegistrationConfig.device)")

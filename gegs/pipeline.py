@@ -310,6 +310,17 @@ class Pipeline:
         result.details["fine"] = {"converged": fr.converged, "reason": fr.reason, "loss_start": fr.loss_start,
                                   "loss_final": fr.loss_final, "n_iterations": len(fr.iterations),
                                   "photometric": fr.photometric, "degeneracy": fr.degeneracy}
+        if fc.polish == "colored_icp" and pair.src.rgb is not None and pair.tgt.rgb is not None:
+            from gegs.registration.polish import colored_icp_polish
+
+            po = colored_icp_polish(pair.src.xyz, pair.src.rgb, pair.tgt.xyz, pair.tgt.rgb, fr.T, voxel=fc.polish_voxel,
+                                    iterations=fc.polish_iterations, geo_tolerance=fc.polish_geo_tolerance,
+                                    color_tolerance=fc.polish_color_tolerance)
+            result.transform = po.T
+            result.details["fine"]["polish"] = {"kept": po.kept, "residual_start": po.residual_start,
+                                                "residual": po.residual, "color_residual_start": po.color_residual_start,
+                                                "color_residual": po.color_residual, "seconds": po.seconds,
+                                                "reason": po.reason}
         timings["fine"] = time.perf_counter() - t0
 
     def _estimate(self, m, verify) -> Estimate:

@@ -145,9 +145,40 @@ def test_flat_wall_needs_color_and_auto_turns_it_on():
     pair, T0 = flat_wall_pair(1, n_points=20_000)
     errs = {}
     for mode in ("off", "auto"):
-        cfg = RegistrationConfig.from_dict({"coarse": "none", "fine": {"photometric": mode}})
+        # the rendering term alone (the colored-ICP polish also sees color, and would blur the point)
+        cfg = RegistrationConfig.from_dict({"coarse": "none", "fine": {"photometric": mode, "polish": "none"}})
         r = Pipeline(cfg).run(pair, init=T0)
         errs[mode] = (rre(r.transform, pair.T_gt), rte(r.transform, pair.T_gt))
         assert r.details["fine"]["photometric"] == (mode == "auto")
     assert errs["off"][1] > 0.05  # geometry alone cannot see the slide along the wall
     assert errs["auto"][0] < 0.3 and errs["auto"][1] < 0.005, errs  # color does
+
+
+def test_colored_icp_polish_is_kept_where_it_tightens_and_refused_where_it_pulls_away(shared_data):
+    """7-Scenes 8->18: point-to-plane alone ends ~0.1 deg / 0.4-0.6 cm off (at 1 cm it follows the depth
+    noise); the colored-ICP polish reaches < 0.05 deg / 0.35 cm and the judge keeps it. 150->199 (36-47% overlap):
+    from the fine stage's pose colored ICP pulls the rotation away (1.7 -> 3.1 deg measured); the
+    judge sees its point-to-plane fit loosen and keeps the start."""
+    from gegs.registration.polish import colored_icp_polish
+
+    cfg = RegistrationConfig.from_dict({"fine": {"polish": "none"}})
+    for name, should_keep in (("7scenes_redkitchen_f0008_f0018", True), ("7scenes_redkitchen_f0150_f0199", False)):
+        pair = load_pair(shared_data / f"pairs/{name}.npz")
+        T = Pipeline(cfg).run(pair).transform
+        po = colored_icp_polish(pair.src.xyz, pair.src.rgb, pair.tgt.xyz, pair.tgt.rgb, T)
+        better = rte(po.T_candidate, pair.T_gt) < rte(T, pair.T_gt)
+        assert better == should_keep and po.kept == should_keep, (name, po)
+        np.testing.assert_allclose(po.T, po.T_candidate if should_keep else T)
+        if should_keep:
+            assert rre(po.T, pair.T_gt) < 0.05 and rte(po.T, pair.T_gt) < 0.0035
+        else:
+            assert "not kept" in po.reason and po.residual > po.residual_start
+
+
+def test_pipeline_reports_the_polish_and_skips_it_without_color(icl):
+    res = Pipeline(RegistrationConfig()).run(icl)
+    po = res.details["fine"]["polish"]
+    assert set(po) >= {"kept", "residual", "color_residual", "seconds"}
+    grey = type(icl)(type(icl.src)(icl.src.xyz, None, "s"), type(icl.tgt)(icl.tgt.xyz, None, "t"), icl.T_gt, {}, "grey")
+    res = Pipeline(RegistrationConfig()).run(grey)
+    assert res.success and "polish" not in res.details["fine"]

@@ -19,7 +19,7 @@ from gegs.pipeline import Pipeline
 def run_events():
     pair = make_pair(SynthConfig(seed=3, overlap=0.6))
     evs = []
-    cfg = RegistrationConfig.from_dict({"fine": {"record_renders": True, "iterations": [2, 2, 2, 2]}})
+    cfg = RegistrationConfig.from_dict({"fine": {"record_renders": True, "iterations": [2, 2, 2]}})
     res = Pipeline(cfg, [evs.append]).run(pair)
     assert res.success
     return evs, res

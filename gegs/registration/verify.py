@@ -92,10 +92,12 @@ class SurfaceResidual:
         src_xyz (N, 3), src_rgb (N, 3), tgt_xyz (M, 3), tgt_rgb (M, 3): clouds in their own frames.
         tau: truncation (m); ~1.5-2 x the point spacing.
         n_samples: source points sampled (deterministically).
+        tgt_normals (M, 3): the target's normals when the caller has them (else estimated at 2 tau).
     """
 
     def __init__(self, src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray,
-                 tau: float, n_samples: int = 3000, color_cap: float = 0.3, seed: int = 0) -> None:
+                 tau: float, n_samples: int = 3000, color_cap: float = 0.3, seed: int = 0,
+                 tgt_normals: np.ndarray | None = None) -> None:
         self.tau, self.color_cap = float(tau), float(color_cap)
         src, rgb = np.asarray(src_xyz, dtype=np.float64), np.asarray(src_rgb, dtype=np.float64)
         if len(src) > n_samples:
@@ -104,7 +106,7 @@ class SurfaceResidual:
         self.sample, self.sample_rgb = src, rgb
         self.tgt, self.tgt_rgb = np.asarray(tgt_xyz, dtype=np.float64), np.asarray(tgt_rgb, dtype=np.float64)
         self.tree = cKDTree(self.tgt)
-        self.normals = estimate_normals(self.tgt, 2.0 * self.tau)
+        self.normals = estimate_normals(self.tgt, 2.0 * self.tau) if tgt_normals is None else np.asarray(tgt_normals)
 
     def __call__(self, Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Ts = np.asarray(Ts, dtype=np.float64)
