@@ -182,3 +182,55 @@ def test_pipeline_reports_the_polish_and_skips_it_without_color(icl):
     grey = type(icl)(type(icl.src)(icl.src.xyz, None, "s"), type(icl.tgt)(icl.tgt.xyz, None, "t"), icl.T_gt, {}, "grey")
     res = Pipeline(RegistrationConfig()).run(grey)
     assert res.success and "polish" not in res.details["fine"]
+
+
+def test_photometric_gradient_magnitudes_against_finite_differences(icl):
+    """d L_photo / d xi at three poses, masks and weights held fixed: the rasterizer's backward against
+    central differences of the same loss (direction and size), and the direct-alignment Jacobian's
+    direction. Measured here: backward / FD size 0.87-0.95 (the CPU backward leaves out a small term),
+    direct / FD 0.62-0.91 (the LM step overshoots by up to 1.6x where it is low: issue #10's lead)."""
+    import torch
+
+    s = RegistrationConfig().fine
+    s = type(s)(**{**s.__dict__, "levels": (0.02,), "iterations": (1,), "color_correction": "none",
+                   "photometric": "on", "photo_levels": "all"})
+    lv = F.build_levels(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, s)[0]
+    for seed in range(3):
+        T = perturb(icl.T_gt, np.random.default_rng(seed), 1.0, 0.02)
+        ov = overlap_points(lv.src_xyz @ T[:3, :3].T + T[:3, 3], lv.tgt_xyz, 0.06, lv.tgt_tree)
+        views = overlap_views(ov, None, n_views=2, sigma=lv.render_sigma, max_size=64)
+        tr = F._render(lv.gs_tgt, np.eye(4), views, "cpu")
+        omega = F._photo_weights(lv, T, views, tr, s)
+
+        def loss(xi, T=T, views=views, tr=tr, omega=omega):
+            twist = F._twist_matrix(torch.tensor(xi, dtype=torch.float64))
+            with torch.no_grad():
+                Tt = torch.linalg.matrix_exp(twist) @ torch.from_numpy(T)
+                return float(F._photo_loss_torch(lv, Tt, views, tr[0], omega, s))
+
+        fd = np.array([(loss(3e-4 * e) - loss(-3e-4 * e)) / 6e-4 for e in np.eye(6)])
+        ga = F.photometric_gradient_autograd(lv, T, views, tr, s)
+        g = F.photometric_terms(lv, T, views, tr, s)[2]
+        cos = lambda a, b: float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))  # noqa: E731
+        assert cos(ga, fd) > 0.99 and 0.8 < np.linalg.norm(ga) / np.linalg.norm(fd) < 1.1, (seed, ga, fd)
+        assert cos(g, fd) > 0.9 and 0.5 < np.linalg.norm(g) / np.linalg.norm(fd) < 1.1, (seed, g, fd)
+
+
+def test_exposure_correction_beats_the_literal_loss_under_a_gain_and_offset():
+    """The flat wall (only color constrains the slide) with the source's exposure changed per channel
+    (gain 1.3 / 0.8 / 1.1, offset +0.05 / -0.03 / 0): the affine correction of eq. 10 ends closer than the
+    literal loss (measured 0.03 deg / 0.11 cm vs 0.13 deg / 0.17 cm)."""
+    from gegs.data.synthetic import flat_wall_pair
+    from gegs.types import Pair, PointCloud
+
+    pair, T0 = flat_wall_pair(1, n_points=20_000)
+    rgb = np.clip(pair.src.rgb * np.array([1.3, 0.8, 1.1]) + np.array([0.05, -0.03, 0.0]), 0, 1).astype(np.float32)
+    exposed = Pair(PointCloud(pair.src.xyz, rgb, "src"), pair.tgt, pair.T_gt, {}, "exposed")
+    err = {}
+    for cc in ("affine", "none"):
+        cfg = RegistrationConfig.from_dict({"coarse": "none",
+                                            "fine": {"photometric": "on", "polish": "none", "color_correction": cc}})
+        r = Pipeline(cfg).run(exposed, init=T0)
+        err[cc] = (rre(r.transform, pair.T_gt), rte(r.transform, pair.T_gt))
+    assert err["affine"][0] < 0.5 * err["none"][0] and err["affine"][1] < err["none"][1], err
+    assert err["affine"][1] < 0.003, err
