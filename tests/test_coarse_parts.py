@@ -168,3 +168,42 @@ def test_compatibility_hypotheses_find_a_small_consistent_set():
     Hs = compatibility_hypotheses(P, Q, np.ones(len(P)), tau=0.05, seeds=50)
     errs = [rre(H, T) + 100 * rte(H, T) for H in Hs]
     assert min(errs) < 2.0
+
+
+def test_eq6_and_eq8_on_a_hand_computed_three_gaussian_case():
+    """One source Gaussian with two target candidates (eq. 6), three correspondences (eq. 8), by hand."""
+    from gegs.registration.gaussian_reg import literal_cross_covariance, soft_assignment
+
+    # eq. 6: d = |dmu|^2 / v^2 + lambda_d ||dSigma||_F / v^2 with v = 0.5, lambda_d = 0.1, gamma = 2
+    d_pos = np.array([[0.25, 0.5]])  # m
+    fro = np.array([[0.0, 0.05]])
+    d1 = 0.25**2 / 0.25  # 0.25
+    d2 = 0.5**2 / 0.25 + 0.1 * 0.05 / 0.25  # 1.02
+    A = soft_assignment(d_pos, fro, np.array([[True, True]]), gamma=2.0, lambda_d=0.1, scale=0.5)
+    e1, e2 = np.exp(-2 * d1), np.exp(-2 * d2)
+    np.testing.assert_allclose(A, [[e1 / (e1 + e2), e2 / (e1 + e2)]], rtol=1e-12)
+    A = soft_assignment(d_pos, fro, np.array([[False, True]]), gamma=2.0, lambda_d=0.1, scale=0.5)
+    np.testing.assert_allclose(A, [[0.0, 1.0]])
+    assert soft_assignment(d_pos, fro, np.array([[False, False]]), gamma=2.0, lambda_d=0.1, scale=0.5).sum() == 0
+
+    # eq. 8 as printed, three correspondences with diagonal target covariances
+    P = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0]])
+    Q = np.array([[1.0, 1, 0], [1, 2, 0], [-1, 1, 0]])
+    w = np.array([1.0, 2.0, 1.0])
+    St = np.stack([np.diag([1.0, 1, 1]), np.diag([2.0, 1, 1]), np.diag([1.0, 4, 1])])
+    cp = np.array([2.0, 2.0, 0]) / 4  # (1*0 + 2*1 + 1*0, 1*0 + 2*0 + 1*2) / 4
+    cq = np.array([1 + 2 - 1, 1 + 4 + 1, 0.0]) / 4
+    H = sum(w[n] * np.diag(1 / np.diag(St[n])) @ np.outer(P[n] - cp, Q[n] - cq) for n in range(3))
+    H_got, cp_got, cq_got = literal_cross_covariance(P, Q, w, St)
+    np.testing.assert_allclose(cp_got, cp)
+    np.testing.assert_allclose(cq_got, cq)
+    np.testing.assert_allclose(H_got, H, atol=1e-8)
+    # with isotropic unit covariances eq. 8-9 recover a known rotation exactly
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    P3 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 1]])
+    H3, a, b = literal_cross_covariance(P3, P3 @ Rz.T + [1, 2, 3], np.ones(4), np.stack([np.eye(3)] * 4))
+    from gegs.registration.gaussian_reg import _svd_solve
+
+    T = _svd_solve(H3, a, b)
+    np.testing.assert_allclose(T[:3, :3], Rz, atol=1e-8)
+    np.testing.assert_allclose(T[:3, 3], [1, 2, 3], atol=1e-8)

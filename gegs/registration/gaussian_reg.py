@@ -44,6 +44,34 @@ class GaussianRegResult:
     rejected: str | None = None  # why the refinement was discarded in favour of the seed, if it was
 
 
+def soft_assignment(d_pos: np.ndarray, fro: np.ndarray, valid: np.ndarray, *, gamma: float, lambda_d: float,
+                    scale: float) -> np.ndarray:
+    """Eq. 6: A_ij = softmax_j(-gamma d_ij), d_ij = ||mu_i - mu_j||^2 + lambda_d ||Sigma_i - Sigma_j||_F, both
+    divided by ``scale``^2 (the 'voxel' reading), over each source Gaussian's valid candidates.
+
+    Args:
+        d_pos (N, k): |mu_i - mu_j| of the candidates; fro (N, k): ||Sigma_i - Sigma_j||_F; valid (N, k).
+    Returns:
+        (N, k) weights; rows sum to 1 where any candidate is valid, 0 elsewhere.
+    """
+    rows = valid.any(1)
+    d = np.where(valid, d_pos**2 / scale**2 + lambda_d * fro / scale**2, np.inf)
+    logits = -gamma * d
+    logits -= np.where(rows[:, None], np.max(np.where(valid, logits, -np.inf), 1, keepdims=True), 0)
+    A = np.where(valid, np.exp(logits), 0.0)
+    return A / np.maximum(A.sum(1, keepdims=True), 1e-12)
+
+
+def literal_cross_covariance(P: np.ndarray, Q: np.ndarray, w: np.ndarray, St: np.ndarray):
+    """Eq. 8 exactly as printed: H = sum_n w_n Sigma_j^-1 (a_n - a_bar)(b_n - b_bar)^T with the weighted
+    centroids a_bar, b_bar. P, Q (n, 3); w (n,); St (n, 3, 3). Returns (H, a_bar, b_bar)."""
+    ws = max(w.sum(), 1e-12)
+    cp = (w[:, None] * P).sum(0) / ws
+    cq = (w[:, None] * Q).sum(0) / ws
+    Sinv = np.linalg.inv(St + 1e-9 * np.eye(3))
+    return np.einsum("n,nij,nj,nk->ik", w, Sinv, P - cp, Q - cq), cp, cq
+
+
 def _weighted_kabsch(P, Q, w):
     ws = max(w.sum(), 1e-12)
     cp = (w[:, None] * P).sum(0) / ws
@@ -107,11 +135,7 @@ def gaussian_registration(
         jj = np.where(valid, j, 0)
         Ss = R @ S_s @ R.T  # rotated source covariances (N, 3, 3)
         fro = np.linalg.norm(Ss[:, None] - S_t[jj], axis=(2, 3))  # (N, k)
-        d = np.where(valid, d_pos**2 / scale**2 + lambda_d * fro / scale**2, np.inf)
-        logits = -gamma * d
-        logits -= np.where(rows[:, None], np.max(np.where(valid, logits, -np.inf), 1, keepdims=True), 0)
-        A = np.where(valid, np.exp(logits), 0.0)
-        A /= np.maximum(A.sum(1, keepdims=True), 1e-12)  # eq. 6, over the candidates
+        A = soft_assignment(d_pos, fro, valid, gamma=gamma, lambda_d=lambda_d, scale=scale)
         A *= op[:, None] * op_t[jj]
         ii, cc = np.nonzero(A > 1e-8)
         w = A[ii, cc]
@@ -120,12 +144,7 @@ def gaussian_registration(
         if weighting == "isotropic":
             T_new = _weighted_kabsch(P, Q, w * 3.0 / np.maximum(np.trace(St, axis1=1, axis2=2), 1e-12))
         elif weighting == "literal":
-            ws = max(w.sum(), 1e-12)
-            cp = (w[:, None] * P).sum(0) / ws
-            cq = (w[:, None] * Q).sum(0) / ws
-            Sinv = np.linalg.inv(St + 1e-9 * np.eye(3))
-            H = np.einsum("n,nij,nj,nk->ik", w, Sinv, P - cp, Q - cq)  # eq. 8 as printed
-            T_new = _svd_solve(H, cp, cq)
+            T_new = _svd_solve(*literal_cross_covariance(P, Q, w, St))
         elif weighting == "gicp":
             T_new = _gicp_step(T, P, Q, S_s[ii], St, w)
         else:
