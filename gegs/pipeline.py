@@ -41,6 +41,7 @@ from gegs.events import (
 )
 from gegs.geometry.se3 import apply
 from gegs.registration.estimators import Estimate, lgr, ransac
+from gegs.registration.fine_records import FineIteration
 from gegs.registration.gaussian_reg import gaussian_registration
 from gegs.registration.matching import FPFHMatcher
 from gegs.registration.superpoints import SuperpointCloud, build_superpoints
@@ -64,7 +65,7 @@ class RegistrationResult:
     inlier_ratio: float
     method: str
     timings: dict[str, float] = field(default_factory=dict)
-    iterations: list[dict[str, Any]] = field(default_factory=list)
+    iterations: list[FineIteration] = field(default_factory=list)  # the fine stage's, in order
     metrics: dict[str, Any] = field(default_factory=dict)
     details: dict[str, Any] = field(default_factory=dict)
 
@@ -290,10 +291,9 @@ class Pipeline:
         fc = dataclasses.replace(self.config.fine, device=self.config.device)
         t0 = time.perf_counter()
 
-        def on_step(info, images):
-            self.emit(RefineStep(run_id=rid, iteration=info["iteration"], T=np.asarray(info["T"]),
-                                 loss_photo=info["loss_photo"], loss_geo=info["loss_geo"],
-                                 loss_total=info["loss_total"], renders=images))
+        def on_step(it: FineIteration, images):
+            self.emit(RefineStep(run_id=rid, iteration=it.iteration, T=np.asarray(it.T), loss_photo=it.loss_photo,
+                                 loss_geo=it.loss_geo, loss_total=it.loss_total, renders=images))
 
         def on_views(v) -> None:
             self.emit(RenderViews(run_id=rid, names=tuple(f"view{k}" for k in range(len(v.viewmats))),

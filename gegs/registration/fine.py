@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -58,6 +58,7 @@ from gegs.geometry.gaussians import GaussianSet
 from gegs.geometry.neighbors import estimate_normals
 from gegs.geometry.se3 import apply, rotation_angle, se3_exp
 from gegs.geometry.subsample import grid_subsample
+from gegs.registration.fine_records import FineIteration, FineResult
 from gegs.render.cameras import Views, overlap_points, overlap_views
 from gegs.render.rasterize import rasterize
 
@@ -73,18 +74,6 @@ class Level:
     gs_src: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None  # means, covs, colors, opacities
     gs_tgt: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None  # (None: no photometric term here)
     render_sigma: float
-
-
-@dataclass
-class FineResult:
-    T: np.ndarray
-    iterations: list[dict[str, Any]] = field(default_factory=list)
-    converged: bool = False
-    reason: str = ""
-    loss_start: float = float("nan")
-    loss_final: float = float("nan")
-    photometric: bool = False  # whether L_photo was used
-    degeneracy: float | None = None  # the 'auto' test's eigenvalue ratio, when it ran
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -396,7 +385,7 @@ class Recorder:
 def refine(
     src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray, T0: np.ndarray,
     settings: FineConfig | None = None, *, superpoints: tuple[GaussianSet, GaussianSet] | None = None,
-    on_step: Callable[[dict[str, Any], dict | None], None] | None = None,
+    on_step: Callable[[FineIteration, dict | None], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     on_views: Callable[[Any], None] | None = None,
 ) -> FineResult:
@@ -437,11 +426,12 @@ def refine(
                 it_global += 1
                 if info["loss_total"] < best_l:
                     best_T, best_l = T_step.copy(), info["loss_total"]
-                info.update(iteration=it_global, level=li, voxel=lv.voxel, accepted=True, T=T_step.tolist(),
-                            n_pix=0, step=0.0)
-                res.iterations.append(info)
+                rec = FineIteration(iteration=it_global, level=li, voxel=lv.voxel, accepted=True, T=T_step.tolist(),
+                                    loss_photo=info["loss_photo"], loss_geo=info["loss_geo"],
+                                    loss_total=info["loss_total"], n_geo=info["n_geo"], n_pix=0, step=0.0)
+                res.iterations.append(rec)
                 if on_step is not None:
-                    on_step(info, recorder(T_step) if recorder is not None else None)
+                    on_step(rec, recorder(T_step) if recorder is not None else None)
             T = best_T
             continue
         cur = evaluate(T)
@@ -467,13 +457,12 @@ def refine(
                     best_T, best = T.copy(), cur
             else:
                 mu = min(mu * 10, 1e6)
-            info = {"iteration": it_global, "level": li, "voxel": lv.voxel, "accepted": bool(accepted),
-                    "T": T.tolist(), "loss_photo": cur["loss_photo"], "loss_geo": cur["loss_geo"],
-                    "loss_total": cur["loss_total"], "n_geo": cur["n_geo"], "n_pix": cur["n_pix"],
-                    "step": float(np.linalg.norm(step))}
-            res.iterations.append(info)
+            rec = FineIteration(iteration=it_global, level=li, voxel=lv.voxel, accepted=bool(accepted), T=T.tolist(),
+                                loss_photo=cur["loss_photo"], loss_geo=cur["loss_geo"], loss_total=cur["loss_total"],
+                                n_geo=int(cur["n_geo"]), n_pix=int(cur["n_pix"]), step=float(np.linalg.norm(step)))
+            res.iterations.append(rec)
             if on_step is not None:
-                on_step(info, recorder(T) if recorder is not None else None)
+                on_step(rec, recorder(T) if recorder is not None else None)
             dT = float(rotation_angle(se3_exp(step)[:3, :3]) + np.linalg.norm(step[3:]))
             if dT < s.tolerance:  # accepted or not: a step this small changes nothing
                 res.converged = True
