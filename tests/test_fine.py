@@ -234,3 +234,18 @@ def test_exposure_correction_beats_the_literal_loss_under_a_gain_and_offset():
         err[cc] = (rre(r.transform, pair.T_gt), rte(r.transform, pair.T_gt))
     assert err["affine"][0] < 0.5 * err["none"][0] and err["affine"][1] < err["none"][1], err
     assert err["affine"][1] < 0.003, err
+
+
+def test_adam_through_the_rasterizer_moves_the_flat_wall_by_color():
+    """The paper's solver (A.1): Adam on the twist through the rasterizer's backward, photometric term on.
+    On the flat wall (geometry leaves the slide free) it must move the pose by color: measured 2.0 deg /
+    7.2 cm -> 0.49 deg / 1.6 cm in 208 steps (21 s; LM: 0.04 deg / 0.10 cm in 23 iterations, 1.6 s)."""
+    from gegs.data.synthetic import flat_wall_pair
+
+    pair, T0 = flat_wall_pair(1, n_points=20_000)
+    cfg = RegistrationConfig.from_dict({"coarse": "none", "fine": {"photometric": "on", "polish": "none",
+                                                                   "solver": "adam"}})
+    r = Pipeline(cfg).run(pair, init=T0)
+    assert r.details["fine"]["photometric"]
+    assert rte(r.transform, pair.T_gt) < rte(T0, pair.T_gt) / 3
+    assert rre(r.transform, pair.T_gt) < rre(T0, pair.T_gt) / 3
