@@ -301,7 +301,9 @@ class JobScene:
         get = (lambda k, d=None: res.get(k, d)) if isinstance(res, dict) else (lambda k, d=None: getattr(res, k, d))
         T = get("transform")
         if T is not None and self.steps and not np.allclose(np.asarray(T, np.float64), self.steps[-1].T):
-            self._add_step(Step("final (best iterate)", np.asarray(T, np.float64), self.steps[-1].iteration))
+            polished = ((get("details") or {}).get("fine") or {}).get("polish", {}).get("kept")
+            label = "final (1 cm colored-ICP polish, kept)" if polished else "final (best iterate)"
+            self._add_step(Step(label, np.asarray(T, np.float64), self.steps[-1].iteration))
         ok = bool(get("success", False))
         self.status = "done"
         metrics = get("metrics") or {}

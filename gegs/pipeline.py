@@ -3,8 +3,10 @@
     pair -> superpoints + Gaussians (eq. 4)          SuperpointGaussians x2
          -> superpoint / point matching               Correspondences, Attention
          -> robust hypothesis (LGR | RANSAC)          CoarsePose(method='lgr'|'ransac')
-         -> Gaussian superpoint registration (6-9)    CoarsePose(method='gaussian')
+            (success gate; learned evidence too thin -> the FPFH matcher tries, ``matcher_fallback``)
+         -> Gaussian superpoint registration (6-9)    CoarsePose(method='gaussian', kept=...)
          -> fine refinement (eq. 10-17, optional)     RenderViews (with record_renders), RefineStep x iterations
+            (then the 1 cm colored-ICP polish, ``fine.polish``, kept or not: details.fine.polish)
          -> RegistrationResult                        Finished | Failed
 
 Inference never reads ``pair.T_gt``; when it is known, the result carries metrics and the

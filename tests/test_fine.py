@@ -187,8 +187,9 @@ def test_pipeline_reports_the_polish_and_skips_it_without_color(icl):
 def test_photometric_gradient_magnitudes_against_finite_differences(icl):
     """d L_photo / d xi at three poses, masks and weights held fixed: the rasterizer's backward against
     central differences of the same loss (direction and size), and the direct-alignment Jacobian's
-    direction. Measured here: backward / FD size 0.87-0.95 (the CPU backward leaves out a small term),
-    direct / FD 0.62-0.91 (the LM step overshoots by up to 1.6x where it is low: issue #10's lead)."""
+    direction. Measured at these 64 px views: backward / FD size 0.87-0.95, direct / FD 0.62-0.91; at
+    256 px 0.97-0.99 and 0.86-0.88: pixel size explains the backward's gap, not the direct Jacobian's
+    ~13% shortfall (a Gauss-Newton step 1.15x too long, up to 1.6x at coarse views: issue #10's lead)."""
     import torch
 
     s = RegistrationConfig().fine
