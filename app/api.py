@@ -239,6 +239,7 @@ def list_jobs(request: Request) -> list[dict[str, Any]]:
     out = []
     for job in _manager(request).list():
         d = job.to_json()
+        d["outcome"] = job.outcome()
         d.pop("result", None)
         out.append(d)
     return out
@@ -246,7 +247,7 @@ def list_jobs(request: Request) -> list[dict[str, Any]]:
 
 @router.get("/jobs/{job_id}")
 def get_job(job=Depends(existing_job)) -> dict[str, Any]:
-    return job.to_json()
+    return {**job.to_json(), "outcome": job.outcome()}
 
 
 @router.delete("/jobs/{job_id}")

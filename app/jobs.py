@@ -111,6 +111,24 @@ class Job:
     def to_json(self) -> dict[str, Any]:
         return sanitize(asdict(self))
 
+    def outcome(self) -> dict[str, str]:
+        """What a job means to the user, in one place (the page shows ``label`` and ``reason``):
+        'registered' / 'not registered' (ran, but the pose is not trusted: the result's reason) for a done
+        job, else 'failed' / 'interrupted' (with the error) / 'cancelled' / 'queued' / 'running'."""
+        res = self.result if isinstance(self.result, dict) else {}
+        if self.status == "done":
+            if res.get("success"):
+                return {"label": "registered", "reason": str(res.get("reason", ""))}
+            reason = str(res.get("reason", "no trustworthy pose"))
+            fine = (self.config or {}).get("fine", {})
+            if not isinstance(fine, dict) or fine.get("enabled", True):
+                reason += "; fine stage skipped: the coarse stage found no trustworthy pose"
+            return {"label": "not registered", "reason": reason}
+        if self.status == "failed":
+            label = "interrupted" if self.error == INTERRUPTED else "failed"
+            return {"label": label, "reason": self.error or ""}
+        return {"label": self.status, "reason": self.error or ""}
+
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Job:
         known = {f.name for f in fields(cls)}

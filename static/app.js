@@ -97,17 +97,24 @@ async function loadJobs() {
   const ul = $("#jobs");
   ul.replaceChildren(...jobs.slice(0, 50).map((j) => el("li", {
     "data-job": j.id, class: state.job === j.id ? "selected" : "", onclick: () => openJob(j.id, true),
-    title: j.error || "" },
-  el("span", { class: `status ${j.status}` }, j.status), el("span", { class: "pair", title: j.pair_id }, pairName(j.pair_id)),
+    title: outcomeOf(j).reason || "" },
+  el("span", { class: `status ${outcomeClass(j)}`, title: outcomeOf(j).reason }, outcomeOf(j).label),
+  el("span", { class: "pair", title: j.pair_id }, pairName(j.pair_id)),
   el("code", {}, j.id))));
   const cur = jobs.find((j) => j.id === state.job);
   if (cur) showJobStatus(cur);
 }
 
+// the server's one rule for what a job means (app/jobs.py Job.outcome): registered / not registered / ...
+function outcomeOf(job) { return job.outcome || { label: job.status, reason: job.error || "" }; }
+function outcomeClass(job) { return outcomeOf(job).label.replace(/ /g, "-"); }
+
 function showJobStatus(job) {
   const st = $("#job-status");
-  st.textContent = job.status; st.className = `status ${job.status}`;
-  $("#job-error").textContent = job.error ? `${job.status}: ${job.error}` : "";
+  const o = outcomeOf(job);
+  st.textContent = o.label; st.className = `status ${outcomeClass(job)}`; st.title = o.reason;
+  const explain = ["not registered", "failed", "interrupted", "cancelled"].includes(o.label) && o.reason;
+  $("#job-error").textContent = explain ? `${o.label}: ${o.reason}` : "";
   $("#job-cancel").disabled = !(job.status === "queued" || job.status === "running");
   const final = ["done", "failed", "cancelled"].includes(job.status);
   setLink("#link-rrd", final ? `/api/jobs/${job.id}/recording.rrd` : null);

@@ -96,7 +96,7 @@ def test_job_page_scene_and_iteration_slider(browser, done_job):
     page.goto(f"{base}/?job={job_id}")
     page.wait_for_selector("#job:not([hidden])", timeout=30_000)
     assert job_id in page.inner_text("#job-title")
-    _wait(lambda: page.inner_text("#job-status") == "done", what="the page to show the job done")
+    _wait(lambda: page.inner_text("#job-status") == "registered", what="the page to show the job registered")
     # the SSE stream reached the page: the timeline lists the stages and the loss chart has points
     _wait(lambda: "finished: registered" in page.inner_text("#timeline"), what="the Finished event on the page")
     assert "coarse pose (lgr)" in page.inner_text("#timeline")
@@ -192,8 +192,9 @@ def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
     page.wait_for_url("**/?job=*", timeout=30_000)
     new_job = page.url.split("job=")[1]
     assert new_job != job_id
-    _wait(lambda: page.inner_text("#job-status") in ("done", "failed"), timeout=120, what="the uploaded job to end")
-    assert page.inner_text("#job-status") == "done", page.inner_text("#job-error")
+    ended = ("registered", "not registered", "failed")
+    _wait(lambda: page.inner_text("#job-status") in ended, timeout=120, what="the uploaded job to end")
+    assert page.inner_text("#job-status") != "failed", page.inner_text("#job-error")
     job = httpx.get(f"{base}/api/jobs/{new_job}").json()
     assert job["config"]["fine"]["enabled"] is False and job["pair_id"] == pair_id
     assert job["config"]["matcher"] == "fpfh"
@@ -207,4 +208,37 @@ def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
     status = viewer.evaluate("async (u) => (await fetch(u)).status", rrd)
     assert status == 200
     viewer.close()
+    page.close()
+
+
+def test_a_pair_that_does_not_register_says_so(browser, done_job, tmp_path):
+    """Two unrelated rooms: the job runs to the end ("done" in the API) but the page must not call it a
+    success: "not registered" in the job list and the header, with the reason and the skipped fine stage."""
+    from gegs.data.synthetic import make_pair
+    from gegs.io import write_cloud
+    from gegs.types import PointCloud
+
+    base, _ = done_job
+    a, b = make_pair(overlap=0.4, seed=9100), make_pair(overlap=0.4, seed=9200)
+    for name, c in (("a.ply", a.src), ("b.ply", b.tgt)):
+        write_cloud(tmp_path / name, PointCloud(c.xyz[::3].copy(), c.rgb[::3].copy(), c.name))
+    r = httpx.post(base + "/api/pairs", files={"src": ("a.ply", (tmp_path / "a.ply").read_bytes()),
+                                               "tgt": ("b.ply", (tmp_path / "b.ply").read_bytes())}, timeout=120)
+    assert r.status_code == 201, r.text
+    jid = httpx.post(base + "/api/jobs", json={"pair_id": r.json()["id"]}, timeout=60).json()["id"]
+    _wait(lambda: httpx.get(f"{base}/api/jobs/{jid}").json()["status"] in ("done", "failed"), timeout=180,
+          what="the unrelated pair's job to end")
+    job = httpx.get(f"{base}/api/jobs/{jid}").json()
+    assert job["status"] == "done" and job["result"]["success"] is False, job
+    assert job["outcome"]["label"] == "not registered" and "fine stage skipped" in job["outcome"]["reason"]
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{base}/?job={jid}")
+    _wait(lambda: page.inner_text("#job-status") == "not registered", what="the header to say not registered")
+    assert "may not overlap" in page.inner_text("#job-error")
+    assert page.inner_text("#job-error").startswith("not registered: ")
+    item = page.locator(f"#jobs li[data-job='{jid}'] .status")
+    assert item.inner_text() == "not registered" and "may not overlap" in item.get_attribute("title")
+    assert not errors, errors
     page.close()
