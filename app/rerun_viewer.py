@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -110,13 +111,41 @@ class RerunViewer:
         return False
 
     def stop(self) -> None:
+        """Stop the viewer and everything it started. ``rerun_cli/rerun`` is a launcher that runs the real
+        binary as its child, so terminating the launcher alone left the viewer running, holding its ports
+        and memory (issue #12); it runs in its own session, so its process group is the whole tree."""
         if self.proc is None:
             return
-        if self.proc.poll() is None:
-            self.proc.terminate()
+        log.info("stopping the live rerun viewer (process group %s)", self.proc.pid)
+        for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
             try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and _group_alive(self.proc.pid):
+                self.proc.poll()  # reap the launcher so it does not count as alive
+                time.sleep(0.05)
+            if not _group_alive(self.proc.pid):
+                break
+        self.proc.poll()
         self.proc = None
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether any process of group ``pgid`` is still running (zombies aside)."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    for d in os.listdir("/proc") if os.path.isdir("/proc") else ():
+        if d.isdigit():
+            try:
+                fields = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                return True
+    return not os.path.isdir("/proc")

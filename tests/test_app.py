@@ -55,3 +55,67 @@ def test_demo_flag_and_busy_port(tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def _descendants(pid: int) -> set[int]:
+    """Live (non-zombie) processes below ``pid``, read from /proc."""
+    import os
+    from pathlib import Path
+
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                f = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if f[0] != "Z":
+                parent[int(d)] = int(f[1])
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_sigterm_stops_the_rerun_viewer_and_every_child(tmp_path):
+    """Stopping gegs-app must not leave the rerun viewer behind: its launcher runs the real binary as a
+    child, which survived the launcher's terminate (issue #12) and kept its ports and memory."""
+    import subprocess
+    import sys
+    import time
+
+    from conftest import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", "from app.main import main; main()", "--port", str(port),
+                             "--home", str(tmp_path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        assert httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=5).status_code == 200
+        viewer = httpx.get(f"http://127.0.0.1:{port}/api/viewer", timeout=5)
+        kids = _descendants(proc.pid)
+        if viewer.status_code == 200 and viewer.json().get("rerun"):
+            assert kids, "the live viewer runs but no child process was found"
+    finally:
+        proc.terminate()
+        proc.wait(20)
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    assert not [k for k in kids if _alive(k)], "child processes left after SIGTERM"
