@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from gegs import metrics
 from gegs.events import (
     Attention,
     CoarsePose,
@@ -113,6 +114,7 @@ class JobScene:
         self._handles: dict[str, Any] = {}
         self._layer_of: dict[str, str] = {}  # handle key -> its layer checkbox
         self._scale = 1.0
+        self._T_gt: np.ndarray | None = None  # with ground truth, every step shows its own RRE / RTE
         self._closed = False
         self.n_picks = 0
         self._build_gui()
@@ -194,6 +196,7 @@ class JobScene:
         if len(tgt):
             self._set_initial_camera(tgt)
         self.status = "running"
+        self._T_gt = None if ev.T_gt is None else np.asarray(ev.T_gt, np.float64)
         self._md_status.content = (f"**{ev.name}**: {len(ev.src_xyz):,} source / {len(ev.tgt_xyz):,} target points"
                                    + (" (ground truth known)" if ev.T_gt is not None else ""))
         self._add_step(Step("input (as given)", np.eye(4)))
@@ -346,11 +349,20 @@ class JobScene:
         frame.wxyz = quat_from_R(step.T[:3, :3])
         frame.position = step.T[:3, 3]
         loss = "" if step.loss_total is None else f", loss {step.loss_total:.5g}"
-        self._md_step.content = f"showing {k} / {len(self.steps) - 1}: **{step.label}**{loss}"
+        err = self._step_error(step)
+        err = "" if err is None else f"; vs ground truth: RRE {err[0]:.3f} deg, RTE {err[1]:.2f} cm"
+        self._md_step.content = f"showing {k} / {len(self.steps) - 1}: **{step.label}**{loss}{err}"
         for kind in self._corr:
             self._draw_matches(kind)
         self._draw_attention()
         self._show_renders(step)
+
+    def _step_error(self, step: Step) -> tuple[float, float] | None:
+        """(RRE deg, RTE cm) of a step's pose when the ground truth is known, so a step that makes the
+        pose worse shows at once."""
+        if self._T_gt is None:
+            return None
+        return float(metrics.rre(step.T, self._T_gt)), float(metrics.rte(step.T, self._T_gt) * 100)
 
     def _show_renders(self, step: Step) -> None:
         renders = step.renders
@@ -483,6 +495,7 @@ class JobScene:
                     "shown_label": step.label if step else None,
                     "src_pose": step.T.tolist() if step else None,
                     "steps": [s.label for s in self.steps], "clients": len(self.server.get_clients()),
+                    "step_errors": [self._step_error(s) for s in self.steps],
                     "attention_query": int(self.query.value), "attention_text": self._md_att.content,
                     "picks": self.n_picks}
 

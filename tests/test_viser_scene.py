@@ -44,8 +44,14 @@ def test_scene_holds_the_run(run_events):
         assert sum(s.startswith("fine iteration") for s in st["steps"]) == n_fine
         assert st["shown"] == st["n_steps"] - 1 and np.allclose(st["src_pose"], res.transform)
         assert int(sc.slider.max) == st["n_steps"] - 1
+        # ground truth known: every step carries its own error, the final one far below the input's
+        errs = st["step_errors"]
+        assert len(errs) == st["n_steps"] and all(e is not None for e in errs)
+        assert errs[-1][0] < 0.2 * errs[0][0] and errs[-1][1] < 0.2 * errs[0][1]
+        assert "vs ground truth: RRE" in sc._md_step.content
         sc.select(0)
         assert np.allclose(sc.state()["src_pose"], np.eye(4)) and int(sc.slider.value) == 0
+        assert f"RRE {errs[0][0]:.3f} deg" in sc._md_step.content
         assert sc.plot is not None  # the loss plot was drawn
         assert {"camera_view0", "src_cloud", "tgt_cloud", "matches_superpoint"} <= set(sc._handles)
         # attention: a picked superpoint draws lines to its top-k keys
