@@ -52,6 +52,8 @@ from gegs.viz import downsample_idx, line_colors, point_spacing, to_u8
 log = logging.getLogger(__name__)
 
 MAX_POINTS = 200_000
+COLOR_MODES = ("own colors", "source orange / target blue")
+FLAT = {"src": (255, 180, 0), "tgt": (0, 166, 237)}  # Open3D's draw_registration_result colors
 TOP_K = 8
 LAYERS = (("src_cloud", "source cloud", True), ("tgt_cloud", "target cloud", True),
           ("src_gaussians", "source Gaussians", False), ("tgt_gaussians", "target Gaussians", False),
@@ -115,6 +117,7 @@ class JobScene:
         self._layer_of: dict[str, str] = {}  # handle key -> its layer checkbox
         self._scale = 1.0
         self._T_gt: np.ndarray | None = None  # with ground truth, every step shows its own RRE / RTE
+        self._own_colors: dict[str, np.ndarray] = {}  # side -> its cloud's colors (uint8), for the color modes
         self._closed = False
         self.n_picks = 0
         self._build_gui()
@@ -135,6 +138,10 @@ class JobScene:
         with self._loss_folder:
             self._md_loss = gui.add_markdown("the loss curve appears with the fine stage")
         with gui.add_folder("Layers"):
+            self.colors = gui.add_dropdown("colors", COLOR_MODES, initial_value=COLOR_MODES[0],
+                                           hint="'source orange / target blue' (Open3D's draw_registration_result "
+                                                "convention) makes a misalignment visible; the default for grey pairs")
+            self.colors.on_update(lambda _: self._apply_colors())
             self.layers = {}
             for key, label, on in LAYERS:
                 cb = gui.add_checkbox(label, on)
@@ -154,6 +161,17 @@ class JobScene:
         with self._renders_folder:
             self._md_renders = gui.add_markdown("renders appear with the fine stage")
             self._render_imgs: dict[str, Any] = {}
+
+    def _apply_colors(self) -> None:
+        """Both clouds in their own colors, or one flat color per cloud (assigned on the existing handles)."""
+        with self._lock:
+            own = self.colors.value == COLOR_MODES[0]
+            with self.server.atomic():
+                for side in ("src", "tgt"):
+                    h = self._handles.get(f"{side}_cloud")
+                    if h is not None and side in self._own_colors:
+                        c = self._own_colors[side]
+                        h.colors = c if own else np.broadcast_to(np.asarray(FLAT[side], np.uint8), c.shape).copy()
 
     def _apply_visibility(self, layer: str | None = None) -> None:
         """Show or hide the nodes of ``layer`` (all layers when None) as its checkbox says."""
@@ -193,6 +211,12 @@ class JobScene:
             h = sc.add_point_cloud(f"/{side}/cloud", x, c, point_size=size, point_shape="rounded",
                                    precision="float32")
             self._put(f"{side}_cloud", h, f"{side}_cloud")
+            self._own_colors[side] = np.asarray(c, np.uint8)
+        grey = all(float(np.ptp(np.asarray(rgb, np.float32), axis=0).max(initial=0.0)) < 1e-6
+                   for rgb in (ev.src_rgb, ev.tgt_rgb))
+        if grey:  # no colors to look at: the two-color mode is the one that shows anything
+            self.colors.value = COLOR_MODES[1]
+        self._apply_colors()
         if len(tgt):
             self._set_initial_camera(tgt)
         self.status = "running"

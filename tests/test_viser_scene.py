@@ -44,6 +44,16 @@ def test_scene_holds_the_run(run_events):
         assert sum(s.startswith("fine iteration") for s in st["steps"]) == n_fine
         assert st["shown"] == st["n_steps"] - 1 and np.allclose(st["src_pose"], res.transform)
         assert int(sc.slider.max) == st["n_steps"] - 1
+        # color modes: flat source orange / target blue, assigned on the same handles, and back
+        src_h, own = sc._handles["src_cloud"], np.array(sc._handles["src_cloud"].colors)
+        sc.colors.value = "source orange / target blue"
+        sc._apply_colors()
+        assert (np.asarray(sc._handles["src_cloud"].colors) == (255, 180, 0)).all()
+        assert (np.asarray(sc._handles["tgt_cloud"].colors) == (0, 166, 237)).all()
+        assert sc._handles["src_cloud"] is src_h  # not re-added
+        sc.colors.value = "own colors"
+        sc._apply_colors()
+        assert np.array_equal(np.asarray(sc._handles["src_cloud"].colors), own)
         # ground truth known: every step carries its own error, the final one far below the input's
         errs = st["step_errors"]
         assert len(errs) == st["n_steps"] and all(e is not None for e in errs)
@@ -103,3 +113,18 @@ def test_manager_keeps_running_and_recent(run_events):
         assert mgr.create("q") is empty
     finally:
         mgr.close()
+
+
+def test_a_colorless_pair_opens_in_source_orange_target_blue():
+    from gegs.events import PairLoaded
+
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(500, 3)).astype(np.float32)
+    grey = np.full((500, 3), 0.5, np.float32)
+    sc = JobScene("grey")
+    try:
+        sc(PairLoaded(name="grey", src_xyz=xyz, src_rgb=grey, tgt_xyz=xyz + 1, tgt_rgb=grey, T_gt=None))
+        assert sc.colors.value == "source orange / target blue"
+        assert (np.asarray(sc._handles["src_cloud"].colors) == (255, 180, 0)).all()
+    finally:
+        sc.close()
