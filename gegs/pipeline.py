@@ -101,8 +101,6 @@ def check_config(config: RegistrationConfig) -> RegistrationConfig:
     request at once; :class:`Pipeline` calls it too. Raises ``ConfigError``."""
     cfg = config.validate()
     check_device(cfg.device)
-    if cfg.matcher not in ("fpfh", "learned"):
-        raise ConfigError(f"unknown matcher {cfg.matcher!r} (expected fpfh or learned)")
     if cfg.matcher == "learned" and cfg.model.weights and not Path(cfg.model.weights).is_file():
         raise ConfigError(f"config model.weights: {cfg.model.weights!r}: no such checkpoint file")
     return cfg
@@ -319,10 +317,7 @@ class Pipeline:
                                     iterations=fc.polish_iterations, geo_tolerance=fc.polish_geo_tolerance,
                                     color_tolerance=fc.polish_color_tolerance)
             result.transform = po.T
-            result.details["fine"]["polish"] = {"kept": po.kept, "residual_start": po.residual_start,
-                                                "residual": po.residual, "color_residual_start": po.color_residual_start,
-                                                "color_residual": po.color_residual, "seconds": po.seconds,
-                                                "reason": po.reason}
+            result.details["fine"]["polish"] = {k: v for k, v in asdict(po).items() if k not in ("T", "T_candidate")}
         timings["fine"] = time.perf_counter() - t0
 
     def _estimate(self, m, verify) -> Estimate:

@@ -77,10 +77,6 @@ class Level:
 
 
 # ------------------------------------------------------------------------------------- helpers
-def _normals(xyz: np.ndarray, radius: float) -> np.ndarray:
-    return estimate_normals(xyz, radius)
-
-
 def point_gaussians(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, voxel: float,
                     opacity: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One flat Gaussian per point: std 0.6 v in the tangent plane, 0.1 v along the normal."""
@@ -106,7 +102,7 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
         tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
         if len(sx) > s.max_geo_points:  # a deterministic subset keeps the geometric term's cost bounded
             sx = sx[np.random.default_rng(k).choice(len(sx), s.max_geo_points, replace=False)]
-        tn = _normals(tx, 2.5 * v)
+        tn = estimate_normals(tx, 2.5 * v)
         rv = max(v, s.render_voxel_min)
         gs = gt = None
         sigma = 0.6 * rv
@@ -119,8 +115,8 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
         elif wants_photo:
             rsx, rsc, _ = grid_subsample(src_xyz, src_rgb, rv)
             rtx, rtc, _ = (tx, tc, None) if rv == v else grid_subsample(tgt_xyz, tgt_rgb, rv)
-            rtn = tn if rv == v else _normals(rtx, 2.5 * rv)
-            gs = point_gaussians(rsx, rsc, _normals(rsx, 2.5 * rv), rv)
+            rtn = tn if rv == v else estimate_normals(rtx, 2.5 * rv)
+            gs = point_gaussians(rsx, rsc, estimate_normals(rsx, 2.5 * rv), rv)
             gt = point_gaussians(rtx, rtc, rtn, rv)
         levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), gs, gt, sigma))
     return levels
@@ -297,7 +293,7 @@ def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineC
     units). A plane leaves three directions free (ratio ~1e-6); rooms measure >= 8e-4 here."""
     sx, _, _ = grid_subsample(src_xyz, None, voxel)
     tx, _, _ = grid_subsample(tgt_xyz, None, voxel)
-    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), _normals(tx, 2.5 * voxel), cKDTree(sx),
+    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), estimate_normals(tx, 2.5 * voxel), cKDTree(sx),
                cKDTree(tx), None, None, 0.0)
     _, H, _, n = geometric_terms(lv, T, s, 3 * voxel, False)
     if n < 10:
@@ -363,8 +359,8 @@ class Recorder:
         v = max(s.render_voxel_min, s.levels[-1])
         sx, sc, _ = grid_subsample(src_xyz, src_rgb, v)
         tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
-        tn = _normals(tx, 2.5 * v)
-        self.gs_src = point_gaussians(sx, sc, _normals(sx, 2.5 * v), v)
+        tn = estimate_normals(tx, 2.5 * v)
+        self.gs_src = point_gaussians(sx, sc, estimate_normals(sx, 2.5 * v), v)
         self.gs_tgt = point_gaussians(tx, tc, tn, v)
         x = sx.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]
         tree = cKDTree(tx)
