@@ -29,7 +29,9 @@ from gegs.config import RegistrationConfig
 from gegs.data import shared_data_dir
 from gegs.data.pairs import load_pair
 from gegs.metrics import rre, rte
+from gegs.geometry.neighbors import voxel_downsample
 from gegs.pipeline import Pipeline
+from gegs.registration.verify import SurfaceResidual
 
 REAL = ["icl_lr1_f0000_f0004_clean", "icl_lr1_f0000_f0004_noisy", "7scenes_redkitchen_f0008_f0018",
         "7scenes_redkitchen_f0008_f0057", "7scenes_redkitchen_f0150_f0199"]
@@ -77,6 +79,7 @@ def main() -> int:
             r = pipe.run(pair)
             assert np.allclose(r.coarse_transform, c.transform), "the fine variants must start from the same pose"
             row[name] = err(r.transform, pair.T_gt)
+            row[f"{name} T"] = np.asarray(r.transform).tolist()
             row[f"{name} s"] = float(r.timings.get("fine", 0.0))
             row[f"{name} photometric"] = bool(r.details.get("fine", {}).get("photometric", False))
         t0 = time.perf_counter()
@@ -104,6 +107,23 @@ def main() -> int:
               f"fine s median {np.median([r[f'{name} s'] for r in rows]):.2f} (colored ICP from the same start "
               f"{np.median([r['cicp@coarse s'] for r in rows]):.2f}), slower than it on "
               f"{sum(r[f'{name} s'] > r['cicp@coarse s'] for r in rows)} of {len(rows)}")
+    # where a variant ends worse than its coarse start: is the ground truth itself the better fit?
+    # (how tightly each pose lays the source on the target, 1 cm grid, the polish's GT-free judge)
+    by_name = {p.name: p for p in pairs(root, args.only)} if any(
+        r[v][0] > r["coarse"][0] or r[v][1] > r["coarse"][1] for r in rows for v in variants) else {}
+    for r in rows:
+        for v in variants:
+            if r[v][0] > r["coarse"][0] or r[v][1] > r["coarse"][1]:
+                p = by_name[r["pair"]]
+                sx, sc = voxel_downsample(p.src.xyz, p.src.colors_or_grey(), 0.01)
+                tx, tc = voxel_downsample(p.tgt.xyz, p.tgt.colors_or_grey(), 0.01)
+                g, col = SurfaceResidual(sx, sc, tx, tc, tau=0.02, n_samples=50_000)(
+                    np.stack([np.asarray(r[f"{v} T"]), p.T_gt]))
+                r[f"{v} fit vs gt"] = [float(g[0]), float(g[1]), float(col[0]), float(col[1])]
+                print(f"\n{r['pair']}: {v} ends worse than its coarse start against T_gt; data fit (1 cm, lower is "
+                      f"better) at its pose vs at T_gt: point-to-plane {g[0]:.4f} vs {g[1]:.4f}, color "
+                      f"{col[0]:.4f} vs {col[1]:.4f}" + (" (its pose fits the data better than T_gt does)"
+                                                         if g[0] < g[1] and col[0] < col[1] else ""))
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0

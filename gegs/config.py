@@ -144,6 +144,9 @@ class FineConfig:
     superpoints_first: bool = _f(True, doc="the first level renders the coarse stage's superpoint Gaussians")
     render_voxel_min: float = _f(0.02, range=(0.005, 1.0), doc="dense render Gaussians at least this far apart (m)")
     n_views: int = _f(4, range=(1, 6), doc="virtual cameras")
+    render_margin: float = _f(6.0, range=(1.0, 1000.0),
+                              doc="source Gaussians farther than this many level voxels from the target at the "
+                                  "level's start are not rendered (fine._near_target: why)")
     max_image: int = _f(96, range=(16, 1024), doc="largest rendered image side (px)")
     photo_color: str = _f("normalized", choices=("normalized", "premultiplied"),
                           doc="eq. 10 compares each render's color divided by its opacity (default: a cloud's "

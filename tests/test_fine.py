@@ -301,3 +301,25 @@ def test_photometric_normal_equations_kernel_matches_the_numpy_form(icl):
     assert np.abs(gn).max() > 0 and np.allclose(Hk, Hk.T)
     np.testing.assert_allclose(Hk, Hn, rtol=1e-6, atol=1e-9 * np.abs(Hn).max())
     np.testing.assert_allclose(gk, gn, rtol=1e-6, atol=1e-9 * np.abs(gn).max())
+
+
+def test_source_gaussians_without_a_target_counterpart_are_not_rendered(icl):
+    """``_near_target`` drops exactly the source Gaussians farther than the margin from every target
+    point at the level's pose (a planted far cluster), keeps every one near it, and falls back to the
+    whole set when too few would remain."""
+    s = RegistrationConfig().fine
+    s = type(s)(**{**s.__dict__, "levels": (0.04,), "iterations": (1,), "photometric": "on", "photo_levels": "all",
+                   "superpoints_first": False})
+    lv = F.build_levels(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, s)[0]
+    means, covs, cols, ops = lv.gs_src
+    far = means[:40] + np.float32([0.0, 0.0, 5.0])  # 5 m behind the camera's scene: no target near
+    lv = F.Level(**{**lv.__dict__, "gs_src": (np.concatenate([means, far]), np.concatenate([covs, covs[:40]]),
+                                              np.concatenate([cols, cols[:40]]), np.concatenate([ops, ops[:40]]))})
+    kept = F._near_target(lv, icl.T_gt, 6 * lv.voxel)
+    d = lv.tgt_tree.query(np.asarray(kept[0], float) @ icl.T_gt[:3, :3].T + icl.T_gt[:3, 3])[0]
+    assert len(kept[0]) <= len(means) and d.max() <= 6 * lv.voxel + 1e-6
+    assert not np.isin(far[:, 2], kept[0][:, 2]).all()  # the planted cluster is gone
+    near = lv.tgt_tree.query(means.astype(float) @ icl.T_gt[:3, :3].T + icl.T_gt[:3, 3])[0] <= 6 * lv.voxel
+    assert len(kept[0]) == int(near.sum())
+    assert all(len(a) == len(kept[0]) for a in kept)
+    assert F._near_target(lv, icl.T_gt, 1e-9)[0].shape == lv.gs_src[0].shape  # fewer than 50 left: all kept

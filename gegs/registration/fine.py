@@ -46,6 +46,7 @@ level, and never one whose loss is above the start's (the start is kept then).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -124,6 +125,27 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
             gt = point_gaussians(rtx, rtc, rtn, rv)
         levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), gs, gt, sigma))
     return levels
+
+
+def _near_target(lv: Level, T: np.ndarray, margin: float):
+    """The level's source render set without the Gaussians farther than ``margin`` from every target
+    point at pose T (the level's start).
+
+    Why: such a Gaussian is source surface the target did not capture. Where it projects, the target
+    render shows no surface (masked out of eq. 10) or the surface behind it, which the target saw
+    because nothing was in front; the source render would show the occluder, ``margin`` off the
+    target, whose depth-gap weight exp(-gamma_d d) zeroes the pixel. Without it, the source render shows
+    what the target shows, so those pixels compare like with like. It also halves the Gaussians the
+    4 cm level renders on the synthetic pairs (s9004: 14,820 -> 7,000; the render 21.6 -> 17.4 ms).
+    Measured on the 15 pairs of ``benchmarks/fine_vs_colored_icp.py`` (benchmarks/README.md, issue
+    #10): photometric-on fine time median 1.29 -> 1.06 s against colored ICP's 1.21 / 1.10 s in the same
+    runs; ``render_margin`` = 1000 turns it off."""
+    means = lv.gs_src[0]
+    d, _ = lv.tgt_tree.query(apply(T, means.astype(np.float64)), k=1, distance_upper_bound=margin, workers=-1)
+    keep = np.isfinite(d)
+    if keep.sum() < 50:
+        return lv.gs_src
+    return tuple(a[keep] for a in lv.gs_src)
 
 
 def _render(gs, T: np.ndarray, views: Views, device: str, normalized: bool = False):
@@ -217,18 +239,21 @@ def exposure(I_s: np.ndarray, I_t: np.ndarray, omega: np.ndarray, mode: str) -> 
     a, b = np.ones((V, C)), np.zeros((V, C))
     if mode == "none":
         return a, b
-    w = omega.reshape(V, -1, 1).astype(np.float64)
+    # the weighted sums as contractions (one pass each, no (V, P, C) temporaries but w * x)
+    w = omega.reshape(V, -1).astype(np.float64)
     x, y = I_s.reshape(V, -1, C).astype(np.float64), I_t.reshape(V, -1, C).astype(np.float64)
-    sw = w.sum(1)  # (V, 1)
+    sw = w.sum(1)[:, None]  # (V, 1)
     ok = sw[:, 0] >= 10
+    wx = w[:, :, None] * x
+    sxy, sxx = np.einsum("vpc,vpc->vc", wx, y), np.einsum("vpc,vpc->vc", wx, x)
     if mode == "affine":
-        mx, my = (w * x).sum(1) / np.maximum(sw, 1e-12), (w * y).sum(1) / np.maximum(sw, 1e-12)
-        cxy = (w * (x - mx[:, None]) * (y - my[:, None])).sum(1)
-        cxx = (w * (x - mx[:, None]) ** 2).sum(1)
+        sx, sy = wx.sum(1), np.einsum("vp,vpc->vc", w, y)
+        d = np.maximum(sw, 1e-12)
+        cxy, cxx = sxy - sx * sy / d, sxx - sx * sx / d  # weighted (co)variances times sw
         aa = np.clip(cxy / np.maximum(cxx, 1e-12), 0.5, 2.0)
-        a[ok], b[ok] = aa[ok], (my - aa * mx)[ok]
+        a[ok], b[ok] = aa[ok], ((sy - aa * sx) / d)[ok]
     else:
-        aa = np.clip((w * x * y).sum(1) / np.maximum((w * x * x).sum(1), 1e-12), 0.5, 2.0)
+        aa = np.clip(sxy / np.maximum(sxx, 1e-12), 0.5, 2.0)
         a[ok] = aa[ok]
     return a, b
 
@@ -429,6 +454,7 @@ def refine(
                 nrm = lv.tgt_normals[lv.tgt_tree.query(ov, k=1, workers=-1)[1]]
                 views = overlap_views(ov, nrm, n_views=s.n_views, sigma=lv.render_sigma, max_size=s.max_image)
                 tgt_render = target_render(lv, views, s)
+                lv = dataclasses.replace(lv, gs_src=_near_target(lv, T, s.render_margin * lv.voxel))
 
         evaluate = _memo(functools.partial(_evaluate, lv, views, tgt_render, gate, mutual, s))
         judges.append(functools.partial(_judge, evaluate))
