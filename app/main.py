@@ -18,6 +18,8 @@ from starlette.exceptions import HTTPException
 
 import gegs
 from app.api import router
+from app.bench import BenchRuns
+from app.bench import router as bench_router
 from app.jobs import DEFAULT_MAX_SECONDS, Job, JobManager, JobStore, StorageError, one_line
 from app.pairs import PairStore
 from app.rerun_viewer import RerunViewer
@@ -67,7 +69,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
                rerun_viewer: bool | None = None, keep_scenes: int = 4, rerun_ports: tuple[int, int] = (0, 0),
                demo_job: bool = False, announce: str | None = None, token: str | None = None,
                allowed_hosts: tuple[str, ...] = (), job_timeout_s: float | None = DEFAULT_MAX_SECONDS,
-               demo: str | None = None) -> FastAPI:
+               demo: str | None = None, bench: tuple | list = ()) -> FastAPI:
     """The app. ``host``: where the live rerun viewer binds (the app's own address; the per-job viser
     servers always bind 127.0.0.1 and are reached through the app, see ``app.scene_proxy``). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
     ``keep_scenes``: viser scenes of finished jobs kept open (older ones are closed, their memory freed).
@@ -75,7 +77,8 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
     job on the built-in demo pair at start-up. ``announce``: the app's base URL, printed when it is ready
     (with the demo job's page). ``token``, ``allowed_hosts``: see :mod:`app.security`. ``job_timeout_s``:
     a job's wall-time limit (None: none); past it the job ends "failed" with that reason. ``demo``: which
-    pair "demo" is, 'real' (the packaged ICL-NUIM scans) or 'synthetic' (default ``$GEGS_DEMO`` or 'real')."""
+    pair "demo" is, 'real' (the packaged ICL-NUIM scans) or 'synthetic' (default ``$GEGS_DEMO`` or 'real').
+    ``bench``: ``gegs bench --report`` folders (or results JSON files) listed at ``/bench`` (:mod:`app.bench`)."""
     home = Path(home).expanduser() if home is not None else default_home()
     home.mkdir(parents=True, exist_ok=True)
     _clean_tmp(home)
@@ -125,6 +128,8 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
             app.state.demo_job = job.id
             if announce:
                 lines.append(f"  the demo pair is registering: {announce}/?job={job.id}{tq.replace('?', '&')}")
+        if announce and app.state.bench.runs:
+            lines.append(f"  benchmark runs ({', '.join(app.state.bench.runs)}): {announce}/bench{tq}")
         if announce:
             print(f"GeGS debugger ready: {announce}/{tq}", *lines, sep="\n", flush=True)
             if token:
@@ -143,6 +148,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
     app = FastAPI(title="GeGS debugger", version=gegs.__version__, lifespan=lifespan)
     app.state.home = home
     app.state.pairs = pairs
+    app.state.bench = BenchRuns(bench)
     app.state.viewer = None
     app.state.viewer_error = None if rerun_viewer else "off (--no-rerun-viewer or GEGS_RERUN_VIEWER=0)"
     app.state.token = token or None
@@ -191,6 +197,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
 
     app.include_router(router)
     app.include_router(scene_router)
+    app.include_router(bench_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", response_class=HTMLResponse)
@@ -247,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a Host name this server answers to besides loopback (repeatable; default $GEGS_ALLOWED_HOSTS)")
     p.add_argument("--job-timeout", type=float, default=None,
                    help=f"a job's wall-time limit in seconds (default $GEGS_JOB_TIMEOUT or {DEFAULT_MAX_SECONDS:g}; 0: none)")
+    p.add_argument("--bench", action="append", default=[], metavar="DIR",
+                   help="list a `gegs bench --report DIR` run at /bench; its failures open as jobs (repeatable)")
     args = p.parse_args(argv)
     import faulthandler
     import secrets
@@ -278,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
                          rerun_viewer=False if args.no_rerun_viewer else None,
                          rerun_ports=(args.rerun_grpc_port, args.rerun_web_port), demo_job=args.demo is not None, demo=args.demo,
                          announce=f"http://{shown}:{args.port}", token=token, allowed_hosts=allowed,
-                         job_timeout_s=timeout if timeout > 0 else None, keep_scenes=max(0, args.keep_scenes))
+                         job_timeout_s=timeout if timeout > 0 else None, keep_scenes=max(0, args.keep_scenes),
+                         bench=[Path(b) for b in args.bench])
     except (GegsError, OSError, ValueError) as e:
         print(f"gegs-app: {e}", file=sys.stderr)
         return 2

@@ -28,8 +28,8 @@ from gegs.baselines import colored_icp, fpfh_ransac
 from gegs.config import RegistrationConfig
 from gegs.data import shared_data_dir
 from gegs.data.pairs import load_pair
-from gegs.metrics import rre, rte
 from gegs.geometry.neighbors import voxel_downsample
+from gegs.metrics import rre, rte
 from gegs.pipeline import Pipeline
 from gegs.registration.verify import SurfaceResidual
 

@@ -27,6 +27,8 @@ class BaselineResult:
     fitness: float
     inlier_rmse: float
     method: str
+    seconds_features: float = 0.0  # fpfh_ransac: of ``seconds``, the voxelization, normals and FPFH
+    correspondences: tuple[np.ndarray, np.ndarray] | None = None  # fpfh_ransac on request: mutual FPFH matches
 
 
 def _o3d_cloud(cloud: PointCloud):
@@ -50,9 +52,10 @@ def _preprocess(pcd, voxel: float):
 
 def fpfh_ransac(
     src: PointCloud, tgt: PointCloud, voxel: float = 0.05, max_iterations: int = 100_000,
-    confidence: float = 0.999, seed: int = 0,
+    confidence: float = 0.999, seed: int = 0, with_correspondences: bool = False,
 ) -> BaselineResult:
-    """Open3D FPFH + RANSAC with the tutorial's settings (see module docstring)."""
+    """Open3D FPFH + RANSAC with the tutorial's settings (see module docstring); with
+    ``with_correspondences``, also the mutual FPFH matches (``correspondences``, not timed)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -60,6 +63,7 @@ def fpfh_ransac(
     t0 = time.perf_counter()
     s_down, s_f = _preprocess(_o3d_cloud(src), voxel)
     t_down, t_f = _preprocess(_o3d_cloud(tgt), voxel)
+    t_feat = time.perf_counter() - t0
     dist = voxel * 1.5
     res = reg.registration_ransac_based_on_feature_matching(
         s_down, t_down, s_f, t_f, True, dist,
@@ -67,8 +71,57 @@ def fpfh_ransac(
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, confidence),
     )
-    return BaselineResult(np.asarray(res.transformation).copy(), time.perf_counter() - t0,
-                          float(res.fitness), float(res.inlier_rmse), "open3d_fpfh_ransac")
+    seconds = time.perf_counter() - t0
+    corr = None
+    if with_correspondences:  # not timed: only the benchmark's inlier ratio reads them
+        corr = _mutual_feature_matches(np.asarray(s_down.points), np.asarray(t_down.points),
+                                       np.asarray(s_f.data).T, np.asarray(t_f.data).T)
+    return BaselineResult(np.asarray(res.transformation).copy(), seconds, float(res.fitness), float(res.inlier_rmse),
+                          "open3d_fpfh_ransac", t_feat, corr)
+
+
+def _mutual_feature_matches(sx: np.ndarray, tx: np.ndarray, sf: np.ndarray, tf: np.ndarray):
+    """Mutual nearest neighbours in FPFH space, best (smallest feature distance) first: the putative
+    correspondences Open3D's mutual filter keeps, as (src (K, 3), tgt (K, 3))."""
+    from scipy.spatial import cKDTree
+
+    d, j = cKDTree(tf).query(sf, k=1, workers=-1)
+    _, back = cKDTree(sf).query(tf, k=1, workers=-1)
+    i = np.nonzero(back[j] == np.arange(len(sf)))[0]
+    order = i[np.argsort(d[i], kind="stable")]
+    return sx[order].astype(np.float64), tx[j[order]].astype(np.float64)
+
+
+def generalized_icp(src: PointCloud, tgt: PointCloud, init: np.ndarray, voxels: tuple[float, ...] = (0.04, 0.02, 0.01),
+                    iterations: tuple[int, ...] = (50, 30, 14)) -> BaselineResult:
+    """GICP (Segal et al. 2009) from ``init``, coarse to fine, correspondences within 2 voxels. small_gicp
+    when it is installed (``pip install small_gicp``; not in this machine's package index), else Open3D's
+    ``registration_generalized_icp``; ``method`` says which ran."""
+    t0 = time.perf_counter()
+    T = np.asarray(init, dtype=np.float64).copy()
+    try:
+        import small_gicp  # noqa: F401
+    except ImportError:
+        small_gicp = None
+    if small_gicp is not None:  # pragma: no cover - not installable here
+        for v, it in zip(voxels, iterations):
+            r = small_gicp.align(tgt.xyz.astype(np.float64), src.xyz.astype(np.float64), T, registration_type="GICP",
+                                 downsampling_resolution=v, max_correspondence_distance=2 * v, max_iterations=it)
+            T = np.asarray(r.T_target_source)
+        return BaselineResult(T, time.perf_counter() - t0, float("nan"), float("nan"), "small_gicp")
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
+    res = None
+    for v, it in zip(voxels, iterations):
+        sd, td = s.voxel_down_sample(v), t.voxel_down_sample(v)
+        res = reg.registration_generalized_icp(sd, td, 2 * v, T, reg.TransformationEstimationForGeneralizedICP(),
+                                               reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                                          max_iteration=it))
+        T = np.asarray(res.transformation).copy()
+    return BaselineResult(T, time.perf_counter() - t0, float(res.fitness), float(res.inlier_rmse),
+                          "open3d_generalized_icp")
 
 
 def colored_icp(

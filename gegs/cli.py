@@ -231,36 +231,49 @@ def _register_one(pipe, pair, init, rrd: str | None, json_path) -> object:
 
 # ---------------------------------------------------------------------------------------- bench
 def cmd_bench(args: argparse.Namespace) -> int:
+    import time
+
     from gegs import bench
-    from gegs.data import shared_data_dir
-    from gegs.data.pairs import load_pair
+    from gegs.bench.runner import executor, print_progress
+    from gegs.bench.summary import markdown_tables
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in bench.METHODS:
             raise GegsError(f"--methods: unknown method {m!r} (expected some of {', '.join(bench.METHODS)})")
-    if args.pairs:
-        pairs = [load_pair(p) for p in args.pairs]
-        for p in pairs:
-            if p.T_gt is None:
-                raise InputError(p.name, "a benchmark pair needs ground truth", field="T_gt")
-        total = len(pairs)
-    else:
-        root = Path(args.data) if args.data else shared_data_dir()
-        if root is None:
-            raise GegsError("no pairs given and the shared data folder was not found (set GEGS_SHARED_DATA or --data)")
-        pairs = list(bench.seven_scenes_pairs(root, min_overlap=args.min_overlap, limit=args.limit))
-        total = len(pairs)
-    from tqdm import tqdm
+    samples = [int(x) for x in args.samples.split(",") if x.strip()] if args.samples else []
+    if any(n < 3 or n > 1_000_000 for n in samples):
+        raise GegsError(f"--samples: each count must be 3..1000000, got {args.samples!r}")
+    if args.workers < 1 or args.workers > 256:
+        raise GegsError(f"--workers: expected 1..256, got {args.workers}")
+    config = None
+    if args.config:
+        try:
+            config = json.loads(Path(args.config).read_text())
+        except (OSError, ValueError) as e:
+            raise GegsError(f"--config {args.config}: not a JSON file ({e})") from None
+        from gegs.config import RegistrationConfig
 
-    bar = tqdm(total=total, desc="bench", unit="pair", file=sys.stderr, disable=not sys.stderr.isatty())
-    config = json.loads(Path(args.config).read_text()) if args.config else None
-    rows = bench.run_benchmark(pairs, methods, progress=lambda k, p: bar.update(1 if k else 0), config=config)
-    bar.close()
-    summary = bench.summarize(rows)
-    print(bench.format_table(summary))
-    if args.json:
-        bench.write_json(args.json, rows, summary)
+        RegistrationConfig.from_dict(config)  # a bad key or value fails here, before any pair runs
+    specs = args.sources or ["shared"]
+    refs = bench.resolve(specs, Path(args.data) if args.data else None, per_bin=args.per_bin)
+    if args.limit:
+        refs = refs[: args.limit]
+    out_json = Path(args.json or (Path(args.report) / "results.json" if args.report else "out/bench.json"))
+    kind = "ray" if args.ray else args.executor
+    print(f"bench: {len(refs)} pairs x {len(methods)} methods ({kind}); results -> {out_json}", file=sys.stderr)
+    t0 = time.perf_counter()
+    doc = bench.run(refs, methods, json_path=out_json, config=config, samples=samples, specs=specs,
+                    execute=executor(kind, args.workers, "" if args.ray in (None, "auto") else args.ray),
+                    progress=print_progress())
+    wall = time.perf_counter() - t0
+    print(markdown_tables(doc["rows"], methods))
+    print(f"\nwall time {wall:.0f} s", file=sys.stderr)
+    if args.report:
+        from gegs.bench.report import write_report
+
+        page = write_report(doc, args.report, app=args.app_url, wall_s=wall)
+        print(f"report: {page}", file=sys.stderr)
     return 0
 
 
@@ -329,15 +342,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rrd", metavar="OUT", help="write a rerun recording of the run")
     s.set_defaults(func=cmd_register)
 
-    s = sub.add_parser("bench", help="GeGS vs Open3D baselines on the same pairs (RR, RRE, RTE, time)")
-    s.add_argument("pairs", nargs="*", metavar="PAIR.npz", help="pairs with ground truth (default: 7-Scenes)")
-    s.add_argument("--methods", default="gegs,gegs_no_gaussian,fpfh_ransac",
-                   help="comma-separated: gegs (defaults), gegs_fpfh, gegs_learned, gegs_ransac, gegs_no_gaussian, fpfh_ransac")
+    s = sub.add_parser("bench", help="every method on the same pairs: IR, FMR, PIR, RR, RRE, RTE, RMSE, time; report")
+    s.add_argument("sources", nargs="*", metavar="SPEC",
+                   help="PAIR.npz, a folder of them, shared (default: the real dataset-GT pairs + 7scenes-val), "
+                        "7scenes-val, 7scenes, rgbd:FOLDER, synth[:N], 3dmatch:ROOT, 3dlomatch:ROOT, kitti:ROOT[:PAIRS.txt]")
+    s.add_argument("--methods", default=",".join(__import__("gegs.bench.methods", fromlist=["DEFAULT_METHODS"]).DEFAULT_METHODS),
+                   help="comma-separated: gegs, gegs_fpfh, gegs_coarse, gegs_no_gaussian, gegs_ransac, gegs_photo, "
+                        "gegs_no_photo, gegs_no_polish, fpfh_ransac, ransac_cicp, ransac_gicp")
+    s.add_argument("--samples", default="", help="RANSAC sample sweep on each method's correspondences (Table 1), "
+                                                "e.g. 5000,2500,1000,500,250")
     s.add_argument("--data", help="shared data folder (default: $GEGS_SHARED_DATA or ../shared/data)")
-    s.add_argument("--min-overlap", type=float, default=0.1, help="7-Scenes: smallest overlap kept")
-    s.add_argument("--limit", type=int, help="7-Scenes: evenly spaced subset of this many pairs")
+    s.add_argument("--per-bin", type=int, help="RGB-D sources: at most this many pairs per overlap bin (evenly by overlap)")
+    s.add_argument("--limit", type=int, help="only the first N pairs")
     s.add_argument("--config", metavar="JSON", help="config overrides for the GeGS methods (a JSON file)")
-    s.add_argument("--json", metavar="OUT", help="write per-pair rows and the summary")
+    s.add_argument("--json", metavar="OUT", help="results (rewritten after every pair; an existing one is resumed)")
+    s.add_argument("--report", metavar="DIR", help="write the HTML + markdown + PNG report there")
+    s.add_argument("--app-url", default="http://127.0.0.1:8000", help="where the report's debugger links point")
+    s.add_argument("--executor", default="process", choices=("process", "serial"), help="local executor")
+    s.add_argument("--workers", type=int, default=1, help="worker processes (each runs whole pairs)")
+    s.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+                   help="run one task per pair on Ray (auto: a local instance; or a cluster address)")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("train", help="train the learned GeGS-PCR matcher (checkpoints, --resume, CSV + rerun logs)")

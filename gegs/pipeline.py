@@ -205,6 +205,7 @@ class Pipeline:
                 m, est, patches, used = m2, est2, patches2, "fpfh"
                 ok, reason = ok2, f"{reason2} (training-free matcher; the learned one: {reason})"
         self._emit_matches(rid, pair, src, tgt, m)
+        match_metrics = self._match_metrics(pair, src, tgt, m) if pair.T_gt is not None else {}
         self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
         check()
@@ -227,7 +228,9 @@ class Pipeline:
             self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings)
         timings["total"] = time.perf_counter() - t_start
         self._startup_timing(timings)
-        return self._with_metrics(result, pair)
+        self._with_metrics(result, pair)
+        result.metrics.update(match_metrics)
+        return result
 
     def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, lap, t: float):
         """One matcher's correspondences and the estimator's pose on them: (matches, estimate, inlier
@@ -350,6 +353,17 @@ class Pipeline:
                            f"target's surface (need {e.min_overlap:.0%}); the clouds may not overlap")
         return True, (f"{est.n_inliers} inlier correspondences ({est.inlier_ratio:.1%}) in {patches} patch pairs"
                       + (f", {est.overlap:.0%} of the source on the target" if est.overlap is not None else ""))
+
+    @staticmethod
+    def _match_metrics(pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> dict[str, float]:
+        """With ground truth: IR (eq. 25) of the point correspondences and PIR (eq. 29) of the superpoint
+        matches, on the method's own correspondences (computed after the fact; nothing reads them)."""
+        pa, pb = src.partition, tgt.partition
+        patches = ([row[k] for row, k in zip(pa.patches, pa.mask)], [row[k] for row, k in zip(pb.patches, pb.mask)])
+        return {"inlier_ratio": metrics.inlier_ratio(m.src_xyz, m.tgt_xyz, pair.T_gt),
+                "patch_inlier_ratio": metrics.patch_inlier_ratio(src.xyz, tgt.xyz, *patches,
+                                                                 np.stack([m.sp_src, m.sp_tgt], 1), pair.T_gt),
+                "n_correspondences": int(len(m.src_xyz)), "n_superpoint_matches": int(len(m.sp_src))}
 
     @staticmethod
     def _with_metrics(result: RegistrationResult, pair: Pair) -> RegistrationResult:

@@ -398,3 +398,53 @@ def test_residual_heat_map_and_threshold_change_the_inlier_fraction(browser, don
     last = _scene(base, job_id)["n_steps"] - 1
     httpx.post(f"{base}/api/jobs/{job_id}/scene/step", json={"step": last}, timeout=30)
     page.close()
+
+
+def test_benchmark_report_opens_offline_and_a_failure_link_opens_its_job(browser, tmp_path):
+    """``gegs bench --report``: the page opens from disk (tables, three plots drawn, failure links); then
+    with ``gegs-app --bench DIR``, ``/bench`` lists the run and one click on a failure opens that pair
+    as a job with the benchmark's config, whose page and scene load."""
+    from gegs.bench import runner as R
+    from gegs.bench.report import write_report
+    from gegs.bench.sources import resolve
+    from gegs.data.pairs import save_pair
+    from gegs.data.synthetic import make_pair
+
+    pairs = tmp_path / "pairs"
+    pairs.mkdir()
+    save_pair(pairs / "good.npz", make_pair(overlap=0.7, seed=9330, width=160, height=120))
+    save_pair(pairs / "low.npz", make_pair(overlap=0.3, seed=9331, width=160, height=120))
+    rep = tmp_path / "run1"
+    doc = R.run(resolve([str(pairs)]), ["gegs_coarse", "fpfh_ransac"], json_path=rep / "results.json",
+                execute=R._Serial(), config={"estimator": {"min_inliers": 10}})
+    write_report(doc, rep)
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto((rep / "index.html").as_uri())
+    assert "gegs_coarse" in page.inner_text("table") and "RR 15°/30cm" in page.inner_text("table")
+    widths = page.evaluate("[...document.images].map(i => i.complete ? i.naturalWidth : 0)")
+    assert len(widths) == 3 and min(widths) > 100, widths
+    links = page.locator("#failures a.open")
+    assert links.count() >= 2 and "/bench/open?run=run1" in links.first.get_attribute("href")
+    page.screenshot(path=str(SCREENSHOTS / "bench_report.png"), full_page=True)
+    with running_app(tmp_path / "home", args=("--bench", str(rep))) as base:
+        page.goto(f"{base}/bench")
+        assert "run1" in page.inner_text("h2")
+        link = page.locator("table.failures a.open", has_text="open").first
+        row = link.locator("xpath=ancestor::tr").inner_text()
+        assert "gegs_coarse" in row or "fpfh_ransac" in row
+        link.click()
+        page.wait_for_url("**/?job=*", timeout=60_000)
+        job_id = page.url.split("job=")[1].split("&")[0]
+        job = wait_done(base, job_id, timeout=180)
+        assert job["status"] == "done", job
+        if "gegs_coarse" in row:  # the exact config the run used reached the job
+            assert job["config"]["estimator"]["min_inliers"] == 10 and job["config"]["fine"]["enabled"] is False
+        page.wait_for_selector("#job:not([hidden])", timeout=30_000)
+        page.frame_locator("#scene").locator("canvas").first.wait_for(timeout=60_000)
+        _wait(lambda: _scene(base, job_id)["clients"] >= 1, what="the opened job's scene to connect")
+        assert "(" in page.inner_text("#job-title") or job_id in page.inner_text("#job-title")
+        page.screenshot(path=str(SCREENSHOTS / "bench_open_job.png"))
+    assert not errors, errors
+    page.close()

@@ -1,0 +1,263 @@
+"""``gegs bench``: sources and readers on fixtures in the real formats, the runner (serial, process pool,
+Ray) with resume and a dying worker, the metrics it computes, the report in Chromium and its debugger links.
+
+The pairs are small generated ones (160 x 120 px scans, ~5-15k points), so a method takes well under a
+second on a pair; the real-data run is the benchmark itself (benchmarks/README.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gegs.bench import runner as R
+from gegs.bench.sources import PairRef, load, resolve
+from gegs.errors import GegsError, InputError
+
+FAST = ["gegs_coarse", "fpfh_ransac"]
+
+
+@pytest.fixture(scope="module")
+def pair_dir(tmp_path_factory) -> Path:
+    """Three small npz pairs (overlaps 0.7, 0.5, 0.3) and one that does not overlap at all."""
+    from gegs.data.pairs import save_pair
+    from gegs.data.synthetic import make_pair
+    from gegs.types import Pair
+
+    d = tmp_path_factory.mktemp("pairs")
+    for k, ov in enumerate((0.7, 0.5, 0.3)):
+        save_pair(d / f"small_{k}.npz", make_pair(overlap=ov, seed=9300 + k, width=160, height=120))
+    a, b = make_pair(overlap=0.5, seed=9310, width=160, height=120), make_pair(overlap=0.5, seed=9311, width=160,
+                                                                               height=120)
+    T = np.eye(4)
+    T[:3, 3] = 0.05  # a "ground truth" between two different rooms: every method must fail it
+    save_pair(d / "unrelated.npz", Pair(a.src, b.tgt, T, {"gt_kind": "made up"}, name="unrelated"))
+    return d
+
+
+def _key(rows):
+    """What must not depend on the executor: everything but the seconds."""
+    return [(r["pair"], r["method"], r.get("error"), np.round(r.get("T", np.eye(4)), 9).tolist(), r.get("ir"),
+             r.get("pir"), r.get("success")) for r in rows]
+
+
+# ------------------------------------------------------------------------------------------ sources
+def test_sources_resolve_a_folder_of_pairs_with_overlap_bins_and_reject_unknown_specs(pair_dir):
+    refs = resolve([str(pair_dir)])
+    assert [r.id for r in refs] == [f"{pair_dir.name}/{n}" for n in ("small_0", "small_1", "small_2", "unrelated")]
+    ov = {r.id.split("/")[1]: r.overlap for r in refs}
+    assert ov["small_0"] > ov["small_1"] > ov["small_2"] > 0.1
+    assert refs[0].bin == "3DMatch" and {r.bin for r in refs} <= {"3DMatch", "3DLoMatch", "below10"}
+    assert resolve([str(pair_dir), str(pair_dir / "small_0.npz")])[0].id == refs[0].id  # no duplicates
+    p = load(PairRef.from_dict(json.loads(json.dumps(refs[1].to_dict()))))  # the recipe survives JSON
+    assert p.meta["bench_id"] == refs[1].id and p.T_gt is not None and len(p.src) > 1000
+    with pytest.raises(InputError, match="unknown benchmark source.*kitti:ROOT"):
+        resolve(["nonsense"])
+    with pytest.raises(InputError, match="not found"):
+        resolve([str(pair_dir / "missing.npz")])
+    s = resolve(["synth:2"])
+    assert len(s) == 8 and len({r.id for r in s}) == 8 and all(int(r.id.split("_s")[1]) >= 9100 for r in s)
+
+
+def _kitti_fixture(root: Path, n: int = 25, step: float = 1.0) -> np.ndarray:
+    """poses/00.txt (camera 0 moving ``step`` m along z a frame), calib.txt (KITTI's axis swap as Tr),
+    velodyne/*.bin (a random cloud per frame, in its own LiDAR frame)."""
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    (root / "poses").mkdir()
+    Tr = np.array([[0, -1, 0, 0.1], [0, 0, -1, -0.05], [1, 0, 0, -0.3], [0, 0, 0, 1.0]])
+    (seq / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\nTr: " + " ".join(f"{v:.9f}" for v in Tr[:3].ravel()) + "\n")
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, 2, 3] = step * np.arange(n)
+    (root / "poses" / "00.txt").write_text("\n".join(" ".join(f"{v:.9f}" for v in p[:3].ravel()) for p in P) + "\n")
+    rng = np.random.default_rng(0)
+    for k in range(n):
+        pts = np.c_[rng.normal(size=(500, 3)) * 10, rng.random(500)].astype(np.float32)
+        pts.tofile(seq / "velodyne" / f"{k:06d}.bin")
+    return Tr
+
+
+def test_kitti_reader_poses_pairs_and_bad_files(tmp_path):
+    from gegs.data.kitti import KittiOdometry, read_pair_list, read_poses, read_scan
+
+    Tr = _kitti_fixture(tmp_path)
+    ds = KittiOdometry(tmp_path)
+    assert ds.sequences() == [0]
+    assert ds.default_pairs(sequences=(0,)) == [(0, 0, 10), (0, 10, 20)]  # the first frame >= 10 m on
+    p = ds.pair(0, 0, 10)
+    # src LiDAR point -> world -> tgt LiDAR frame, by hand: the camera moved 10 m along its z
+    x = p.src.xyz[:5].astype(np.float64)
+    world = (np.c_[x, np.ones(5)] @ Tr.T)[:, :3]  # P_0 = I
+    expect = (np.c_[world - [0, 0, 10.0], np.ones(5)] @ np.linalg.inv(Tr).T)[:, :3]
+    np.testing.assert_allclose(x @ p.T_gt[:3, :3].T + p.T_gt[:3, 3], expect, atol=1e-5)
+    assert p.src.rgb is None and p.meta["outdoor"] and abs(p.meta["distance_m"] - 10) < 1e-6
+    (tmp_path / "pairs.txt").write_text("# seq i j\n0 3 9\n0, 1, 2\n")
+    assert read_pair_list(tmp_path / "pairs.txt") == [(0, 3, 9), (0, 1, 2)]
+    refs = resolve([f"kitti:{tmp_path}:{tmp_path / 'pairs.txt'}"])
+    assert [r.id for r in refs] == ["kitti/00_000003_000009", "kitti/00_000001_000002"]
+    (tmp_path / "bad.txt").write_text("0 3\n")
+    with pytest.raises(InputError, match="line 1: bad pair"):
+        read_pair_list(tmp_path / "bad.txt")
+    (tmp_path / "odd.bin").write_bytes(b"\0" * 15)
+    with pytest.raises(InputError, match="not a Velodyne scan.*15 bytes"):
+        read_scan(tmp_path / "odd.bin")
+    (tmp_path / "poses" / "01.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0\n")
+    with pytest.raises(InputError, match="line 2: bad row"):
+        read_poses(tmp_path / "poses" / "01.txt")
+    with pytest.raises(InputError, match="not a KITTI odometry folder"):
+        KittiOdometry(tmp_path / "sequences")
+
+
+def test_3dmatch_layout_skips_adjacent_fragments_and_takes_rmse_from_gt_info(tmp_path):
+    from gegs.data.synthetic import make_pair
+    from gegs.data.threedmatch import LogEntry, write_gt_info, write_gt_log
+
+    scene = tmp_path / "3DMatch" / "kitchen"
+    scene.mkdir(parents=True)
+    p = make_pair(overlap=0.6, seed=9320, width=160, height=120)
+    clouds = [p.tgt, p.src, p.src]  # fragment 0 = target; 1 and 2 = the source
+    for k, c in enumerate(clouds):
+        np.save(scene / f"cloud_bin_{k}.npy", np.c_[c.xyz, c.rgb].astype(np.float64))
+    write_gt_log(scene / "gt.log", [LogEntry(0, 1, 3, p.T_gt), LogEntry(0, 2, 3, p.T_gt)])
+    write_gt_info(scene / "gt.info", {(0, 1): np.eye(6), (0, 2): np.eye(6) * 2}, 3)
+    refs = resolve([f"3dmatch:{tmp_path / '3DMatch'}"])
+    assert [r.id for r in refs] == ["3DMatch/kitchen/bin2_to_bin0"]  # 0-1 is adjacent: not evaluated
+    pair = load(refs[0])
+    assert np.allclose(pair.T_gt, p.T_gt) and np.allclose(pair.meta["info"], np.eye(6) * 2)
+    T = p.T_gt.copy()
+    T[:3, 3] += [0.3, 0, 0]  # 30 cm off: RMSE from the info matrix is sqrt(2 * 0.09 / 2) = 0.3
+    row = R.evaluate(refs[0], pair, "x", R.MethodRun(T, {"model": 0, "pose": 0, "fine": 0, "total": 0}))
+    assert abs(row["rmse_m"] - 0.3) < 1e-9 and row["success_rmse"] is False and row["success"] is False
+
+
+# ------------------------------------------------------------------------------------------- runner
+class _Counting(R._Serial):
+    def __init__(self) -> None:
+        self.ran: list[str] = []
+
+    def run(self, tasks, on_done):
+        self.ran += [k for k, _ in tasks]
+        super().run(tasks, on_done)
+
+
+@pytest.fixture(scope="module")
+def serial_run(pair_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("serial") / "bench.json"
+    refs = resolve([str(pair_dir)])
+    doc = R.run(refs, FAST, json_path=out, samples=[1000, 250], specs=[str(pair_dir)], execute=R._Serial())
+    return refs, out, doc
+
+
+def test_serial_run_computes_every_metric_and_resumes_without_redoing_pairs(serial_run):
+    refs, out, doc = serial_run
+    rows = doc["rows"]
+    base = [r for r in rows if "@" not in r["method"]]
+    assert [(r["pair"], r["method"]) for r in base] == [(p.id, m) for p in refs for m in FAST]  # interleaved
+    assert {r["method"] for r in rows} >= {"gegs_coarse@ransac1000", "fpfh_ransac@ransac250"}
+    good = [r for r in base if r["pair"].endswith("small_0")]
+    for r in good:
+        assert r["success"] and r["rre_deg"] < 5 and r["rte_m"] < 0.1 and 0 < r["rmse_m"] < 0.2, r
+        assert 0 < r["ir"] <= 1 and r["n_corr"] > 10 and set(r["seconds"]) == {"model", "pose", "fine", "total"}
+    g = next(r for r in good if r["method"] == "gegs_coarse")
+    assert 0 < g["pir"] <= 1 and g["reported_success"] is True
+    bad = [r for r in base if r["pair"].endswith("unrelated")]
+    assert all(not r["success"] for r in bad) and all(r["ir"] < 0.05 for r in bad)
+    # the file on disk is the document, and a second run redoes nothing
+    assert R.load_results(out)["rows"] == json.loads(json.dumps(rows))
+    again = _Counting()
+    doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=again)
+    assert again.ran == [] and _key(doc2["rows"]) == _key(rows)
+    # an interrupted run (two pairs saved) redoes only the rest
+    d = R.load_results(out)
+    d["rows"] = [r for r in d["rows"] if r["pair"] in (refs[0].id, refs[1].id)]
+    out.write_text(json.dumps(d))
+    part = _Counting()
+    doc3 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=part)
+    assert part.ran == [refs[2].id, refs[3].id] and _key(doc3["rows"]) == _key(rows)
+    with pytest.raises(GegsError, match="other methods, config or samples"):
+        R.run(refs, ["gegs_coarse"], json_path=out, samples=[1000, 250], execute=R._Serial())
+
+
+def test_summary_tables_hold_both_recalls_the_sweep_and_the_overlap_bins(serial_run):
+    from gegs.bench.summary import markdown_tables, summarize, sweep_table
+
+    _, _, doc = serial_run
+    rows = doc["rows"]
+    s = {x["method"]: x for x in summarize([r for r in rows if "@" not in r["method"]]) if x["group"].startswith("all") and x["group"] == "all"} \
+        or {x["method"]: x for x in summarize([r for r in rows if "@" not in r["method"]])}
+    g = s["gegs_coarse"]
+    assert g["n"] == 4 and 0 < g["rr_rre_rte"] < 1 and g["rr_rmse"] is not None and 0 < g["fmr"] <= 1
+    assert sorted({d["samples"] for d in sweep_table(rows)}) == [250, 1000]
+    md = markdown_tables(rows, FAST)
+    assert "RR rmse<0.2m" in md and "RR 15°/30cm" in md and "Table 1" in md and "Table 7" in md
+
+
+def test_process_pool_gives_the_serial_numbers_and_retries_a_pair_whose_worker_died(serial_run, tmp_path, monkeypatch):
+    refs, _, doc = serial_run
+    monkeypatch.setenv("GEGS_BENCH_CRASH_ONCE", refs[1].id)  # the worker running this pair dies once
+    monkeypatch.setenv("GEGS_BENCH_CRASH_FLAG", str(tmp_path / "crashed"))
+    out = tmp_path / "pool.json"
+    doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=R.executor("process", 2))
+    assert (tmp_path / "crashed").exists()  # it did die
+    assert not [r for r in doc2["rows"] if r["error"]] and _key(doc2["rows"]) == _key(doc["rows"])
+
+
+@pytest.mark.slow
+def test_ray_gives_the_process_pool_numbers_and_survives_a_killed_worker(serial_run, tmp_path):
+    """A local Ray instance (2 CPUs) runs one task per pair; one worker process is SIGKILLed while it
+    runs a pair, and the run still ends with every pair done (Ray reruns the task), pair for pair equal
+    to the serial run."""
+    ray = pytest.importorskip("ray")
+    import psutil
+
+    refs, _, doc = serial_run
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    killed: list[int] = []
+    try:
+        import threading
+
+        def kill_one():
+            deadline = time.time() + 120
+            while time.time() < deadline and not killed:
+                for p in psutil.process_iter(["pid", "cmdline"]):
+                    cmd = " ".join(p.info["cmdline"] or [])
+                    if "ray::bench_pair" in cmd:
+                        time.sleep(0.5)  # mid-task
+                        p.kill()
+                        killed.append(p.info["pid"])
+                        return
+                time.sleep(0.1)
+
+        t = threading.Thread(target=kill_one, daemon=True)
+        t.start()
+        out = tmp_path / "ray.json"
+        doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=R.executor("ray"))
+        t.join(5)
+    finally:
+        ray.shutdown()
+    assert killed, "no Ray worker was seen running a pair"
+    assert not [r for r in doc2["rows"] if r["error"]] and _key(doc2["rows"]) == _key(doc["rows"])
+
+
+# ------------------------------------------------------------------------------------- CLI, report
+def test_cli_writes_the_report_and_names_a_bad_method(pair_dir, tmp_path):
+    env = dict(os.environ, GEGS_DEBUG="")
+    bad = subprocess.run([sys.executable, "-m", "gegs.cli", "bench", str(pair_dir), "--methods", "gegs,nope"],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode != 0 and "unknown method 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+    rep = tmp_path / "rep"
+    ok = subprocess.run([sys.executable, "-m", "gegs.cli", "bench", str(pair_dir / "small_0.npz"), str(pair_dir / "unrelated.npz"),
+                         "--methods", "gegs_coarse,fpfh_ransac", "--executor", "serial", "--report", str(rep)],
+                        capture_output=True, text=True, env=env, timeout=300)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "| all | gegs_coarse | 2 |" in ok.stdout
+    for f in ("index.html", "tables.md", "results.json", "plots/rr_vs_overlap.png", "plots/error_cdf.png",
+              "plots/time_per_stage.png"):
+        assert (rep / f).is_file() and (rep / f).stat().st_size > 100, f
+    assert "/bench/open?run=rep&amp;pair=pairs%2Funrelated&amp;method=gegs_coarse" in (rep / "index.html").read_text()
