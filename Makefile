@@ -10,7 +10,7 @@ PORT ?= 8000
 RERUN_GRPC_PORT ?= 0
 RERUN_WEB_PORT ?= 0
 
-.PHONY: setup setup-dev demo demo-cli app test lint clean
+.PHONY: setup setup-dev demo demo-cli app test lint clean bench bench-app
 
 setup:
 	@bash scripts/setup.sh
@@ -24,6 +24,12 @@ demo: setup
 
 demo-cli: setup
 	$(VENV)/bin/gegs register gegs/data/assets/icl_livingroom1_f0000_f0004.npz --json out/demo_result.json
+
+bench: setup
+	$(VENV)/bin/gegs bench shared --samples 5000,1000,250 --report out/bench_shared
+
+bench-app: setup
+	$(VENV)/bin/gegs-app --host 127.0.0.1 --port $(PORT) --bench out/bench_shared
 
 app: setup
 	$(VENV)/bin/gegs-app --host 127.0.0.1 --port $(PORT)

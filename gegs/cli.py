@@ -299,7 +299,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = {k: v for k, v in (("iterations", args.iterations), ("max_minutes", args.max_minutes)) if v is not None}
     summary = train(cfg, resume=args.resume, progress=not args.quiet and sys.stderr.isatty(),
                     log=lambda m: print(m, file=sys.stderr), resume_overrides=overrides)
-    print(json.dumps(summary, indent=2, default=_json_default))
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 speaks for the run
+        print(json.dumps(summary, indent=2, default=_json_default))
     return 0
 
 

@@ -257,6 +257,8 @@ class TrainConfig:
     min_overlap: float = _f(0.1, range=(0.0, 1.0), doc="training pairs' overlap range (3DMatch convention, smaller side)")
     max_overlap: float = _f(0.9, range=(0.0, 1.0), doc="...")
     iterations: int = _f(20_000, range=(1, 10_000_000), doc="total optimizer steps")
+    batch_size: int = _f(1, range=(1, 1024), doc="pairs per optimizer step (the effective batch: under torchrun, "
+                                                  "split over the processes; the paper trains with 1)")
     max_minutes: float = _f(0.0, range=(0.0, 100_000.0), doc="stop (after a checkpoint) after this many minutes; 0 = no limit")
     epoch_length: int = _f(1000, range=(1, 1_000_000), doc="iterations per 'epoch' (the lr decays once per epoch)")
     lr: float = _f(1e-4, range=(1e-7, 1.0), doc="Adam learning rate")

@@ -109,3 +109,40 @@ def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
                         "--no-fine", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["metrics"]["rre_deg"] < 5
+
+
+@pytest.mark.shared_data
+def test_two_process_torchrun_equals_one_process_with_the_same_batch(tmp_path, shared_data):
+    """``torchrun --nproc_per_node 2`` (gloo, CPU) with batch_size 2 splits each step's two pairs over the
+    processes and sums their gradients: the same losses and the same weights as one process with
+    batch_size 2 and the same seed. (batch_size 1 in one process is a different run: the check can fail.)"""
+    import torch
+    from conftest import free_port
+
+    def cfg_file(name: str, batch: int):
+        c = _cfg(tmp_path, shared_data, name, iterations=3, batch_size=batch)
+        f = tmp_path / f"{name}.json"
+        f.write_text(json.dumps(c.to_dict()))
+        return f
+
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+    one = subprocess.run([sys.executable, "-m", "gegs.cli", "train", str(cfg_file("one", 2)), "--quiet"],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                          "--master_port", str(free_port()), "-m", "gegs.cli", "train", str(cfg_file("two", 2)), "--quiet"],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert two.returncode == 0, two.stderr[-3000:]
+    assert two.stdout.count('"iteration": 3') == 1  # one summary: rank 0's
+    single = subprocess.run([sys.executable, "-m", "gegs.cli", "train", str(cfg_file("b1", 1)), "--quiet"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert single.returncode == 0, single.stderr[-3000:]
+    la, lb, l1 = _losses(tmp_path / "one"), _losses(tmp_path / "two"), _losses(tmp_path / "b1")
+    assert len(la) == len(lb) == 3 and np.allclose(la, lb, rtol=1e-5, atol=1e-6), (la, lb)
+    wa = torch.load(tmp_path / "one" / "last.pt", weights_only=False)["model"]
+    wb = torch.load(tmp_path / "two" / "last.pt", weights_only=False)["model"]
+    w1 = torch.load(tmp_path / "b1" / "last.pt", weights_only=False)["model"]
+    assert wa.keys() == wb.keys()
+    worst = max(float((wa[k] - wb[k]).abs().max()) for k in wa)
+    assert worst < 1e-5, worst
+    assert max(float((wa[k] - w1[k]).abs().max()) for k in wa) > 1e-4 or not np.allclose(la, l1)  # batch matters

@@ -17,7 +17,6 @@ import html
 import io
 import json
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlencode
@@ -188,6 +187,3 @@ config (start it with <code>gegs-app --bench {html.escape(str(out))}</code>).</p
 def _n(v, scale=1.0) -> str:
     return "-" if v is None else f"{v * scale:.2f}"
 
-
-def copy_json(src: Path, out_dir: Path) -> None:
-    shutil.copyfile(src, Path(out_dir) / "results.json")

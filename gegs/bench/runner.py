@@ -67,6 +67,7 @@ def bench_pair(ref_d: dict[str, Any], methods: list[str], config: dict | None, s
     except (GegsError, OSError, ValueError) as e:
         return [evaluate(ref, None, m, None, f"could not load the pair: {e}") for m in methods]
     rows = []
+    swept: list[tuple[np.ndarray, np.ndarray]] = []  # correspondences already swept on this pair
     for m in methods:
         try:
             run = cached_runner(m, config if m in GEGS_SWITCHES else None)(pair)
@@ -74,8 +75,13 @@ def bench_pair(ref_d: dict[str, Any], methods: list[str], config: dict | None, s
             rows.append(evaluate(ref, pair, m, None, f"{type(e).__name__}: {e}"))
             continue
         rows.append(evaluate(ref, pair, m, run))
-        if samples and run.correspondences is not None and len(run.correspondences[0]) >= 3:
-            for n, (T, sec) in sweep(run.correspondences, tuple(samples)).items():
+        c = run.correspondences
+        if samples and c is not None and len(c[0]) >= 3 and not any(
+                len(a) == len(c[0]) and np.array_equal(a, c[0]) and np.array_equal(b, c[1]) for a, b in swept):
+            # (ablations past the matcher, and the ICPs after FPFH + RANSAC, share their matcher's
+            # correspondences: their sweep would be the same rows again, so the first method names it)
+            swept.append(c)
+            for n, (T, sec) in sweep(c, tuple(samples)).items():
                 rows.append(evaluate(ref, pair, f"{m}@ransac{n}", MethodRun(T, {"model": 0.0, "pose": sec, "fine": 0.0,
                                                                                  "total": sec})))
     return rows

@@ -7,7 +7,7 @@ Specs (``gegs bench SPEC ...``):
 
 - ``PATH.npz``, or a folder of ``.npz`` pairs: the uniform pair format (``shared/data/README.md``).
 - ``shared``: the shared folder's real pairs with dataset ground truth and color (ICL-NUIM 0->4 clean /
-  noisy, 7-Scenes 8->18, 8->57, 150->199), then ``7scenes-val``.
+  noisy, 7-Scenes 8->18, 8->57, 150->199), then ``7scenes-val`` (10 pairs per bin unless ``per_bin``).
 - ``7scenes-val``: pairs of the 7-Scenes ``seq_0_499`` frames 400-499, every 5th frame, binned by overlap
   (3DMatch >= 30%, 3DLoMatch 10-30%). Frames 400-499 were never trained on (``gegs/weights/README.md``).
 - ``7scenes``: the every-20th-frame index (``pair_index_every20.csv``, overlap >= 10%); its frames overlap
@@ -42,6 +42,7 @@ SHARED_REAL = ("icl_lr1_f0000_f0004_clean", "icl_lr1_f0000_f0004_noisy", "7scene
 SYNTH_BINS = ((0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9))
 SYNTH_SEED0 = 9100
 VAL_FRAMES = (400, 499)  # 7-Scenes seq_0_499 frames never trained on
+SHARED_PER_BIN = 10  # 'shared': 7scenes-val pairs per overlap bin (of 136 + 54), unless --per-bin says
 RGBD_STRIDE = 5
 RGBD_MAX_GAP = 100
 
@@ -149,7 +150,7 @@ def _resolve_one(spec: str, data_root: Path | None, per_bin: int | None) -> list
     if spec == "shared":
         root = _need_root(data_root, spec)
         refs = [_npz_ref(root / "pairs" / f"{n}.npz", "shared") for n in SHARED_REAL]
-        return refs + _resolve_one("7scenes-val", root, per_bin)
+        return refs + _resolve_one("7scenes-val", root, per_bin or SHARED_PER_BIN)
     if spec == "7scenes-val":
         folder = _need_root(data_root, spec) / "7scenes_redkitchen" / "seq_0_499"
         return rgbd_refs(folder, "7scenes-val", frames=VAL_FRAMES, per_bin=per_bin)

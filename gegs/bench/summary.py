@@ -93,8 +93,7 @@ def sweep_table(rows: list[dict]) -> list[dict[str, Any]]:
         base, n = m.split("@ransac")
         sel = [r for r in rows if r["method"] == m]
         s = _stats(sel)
-        out.append({"method": base, "samples": int(n), "n": s["n"], "rr_rmse": s["rr_rmse"], "rr_rre_rte": s["rr_rre_rte"],
-                    "ir": None})
+        out.append({"method": base, "samples": int(n), "n": s["n"], "rr_rmse": s["rr_rmse"], "rr_rre_rte": s["rr_rre_rte"]})
     return sorted(out, key=lambda d: (d["method"], -d["samples"]))
 
 

@@ -6,6 +6,16 @@ iteration (= the data position) and the best validation so far. Losses go to ``m
 validation to ``val.csv``, both also to a rerun recording (``train-<session>.rrd``); ``best.pt`` is
 the checkpoint with the best validation registration recall (ties: inlier ratio), which is how runs
 are early-stopped against fitting one scene.
+
+Data parallel: under ``torchrun --nproc_per_node W -m gegs.cli train ...`` (gloo on CPU, nccl on CUDA)
+each optimizer step's ``batch_size`` pairs are split over the W processes (pair b goes to rank b mod W),
+each process backpropagates ``loss_b / batch_size`` for its pairs, and the gradients are summed over the
+processes (:class:`Distributed`), so every process takes the step one process with the same
+``batch_size`` and seed takes (tested with two CPU processes). The gradients are summed by hand rather
+than through ``DistributedDataParallel`` because a parameter that no pair of the step reached (the point
+matcher on a pair without labels) must stay without a gradient, as in one process, so that Adam skips
+it; DDP would give it a zero gradient and Adam would still move it. Rank 0 alone validates, logs and
+writes checkpoints, and decides for all when to.
 """
 
 from __future__ import annotations
@@ -222,6 +232,67 @@ class Logger:
             self.rec.disconnect()
 
 
+class Distributed:
+    """The torchrun process group, or a world of one. ``from_env`` joins it when ``WORLD_SIZE`` > 1."""
+
+    def __init__(self, rank: int = 0, world: int = 1, dist=None, device: str = "cpu") -> None:
+        self.rank, self.world, self.dist, self.device = rank, world, dist, torch.device(device)
+
+    @classmethod
+    def from_env(cls, device: str) -> Distributed:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world <= 1:
+            return cls()
+        import torch.distributed as dist
+
+        cuda = str(device).startswith("cuda")
+        if cuda:  # one GPU per process: torchrun's LOCAL_RANK picks it
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+            torch.cuda.set_device(torch.device(device))
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if cuda else "gloo")
+        return cls(dist.get_rank(), dist.get_world_size(), dist, device)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.dist is not None:
+            self.dist.barrier()
+
+    def sum_(self, t: torch.Tensor) -> torch.Tensor:
+        if self.dist is not None:
+            self.dist.all_reduce(t)
+        return t
+
+    def decide(self, flags: list[bool]) -> list[bool]:
+        """Rank 0's decisions (validate, checkpoint, stop), taken by every rank."""
+        if self.dist is None:
+            return flags
+        t = torch.tensor([float(f) for f in flags], device=self.device)
+        self.dist.broadcast(t, 0)
+        return [bool(x) for x in t.tolist()]
+
+    def sum_grads(self, params: list[torch.nn.Parameter]) -> None:
+        """Sum each parameter's gradient over the ranks; one that no rank produced stays None."""
+        if self.dist is None:
+            return
+        have = torch.tensor([float(p.grad is not None) for p in params], device=self.device)
+        self.dist.all_reduce(have)
+        flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params])
+        self.dist.all_reduce(flat)
+        off = 0
+        for p, h in zip(params, have.tolist()):
+            n = p.numel()
+            p.grad = flat[off:off + n].view_as(p).clone() if h > 0 else None
+            off += n
+
+    def close(self) -> None:
+        if self.dist is not None and self.dist.is_initialized():
+            self.dist.destroy_process_group()
+
+
 def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=print,
           resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run (or resume) training. Returns a summary (iterations, best validation, paths).
@@ -235,6 +306,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    ddp = Distributed.from_env(cfg.device)
+    if ddp.world > 1:
+        if cfg.batch_size % ddp.world:
+            raise ValueError(f"batch_size {cfg.batch_size} does not split over {ddp.world} processes "
+                             f"(make it a multiple of --nproc_per_node)")
+        cfg = dataclasses.replace(cfg, device=str(ddp.device))
+        progress = progress and ddp.main
+        if not ddp.main:
+            log = lambda *a, **k: None  # noqa: E731 - rank 0 speaks for the run
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path = out / "last.pt", out / "best.pt"
@@ -278,10 +358,14 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
         best = ValResult(**state["best"]) if state.get("best") else None
         torch.set_rng_state(state["torch_rng"])
 
+    if not ddp.main:
+        ddp.barrier()  # rank 0 builds the feature caches first; the others then read them
     real, synth, val = load_sources(cfg, reg)
+    if ddp.main:
+        ddp.barrier()
     sampler = PairSampler(real, synth, cfg)
     keep = val_subset(val, cfg.val_pairs)
-    logger = Logger(out, session)
+    logger = Logger(out, session) if ddp.main else None
     log(f"gegs train: {n_trainable} trainable parameters, {sum(len(r.pairs) for r in real)} real pairs, "
         f"{0 if synth is None else len(synth.pairs)} synthetic, {len(keep)} validation pairs; from iteration {it}")
 
@@ -300,31 +384,47 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
     t_ck = t_val = time.perf_counter()
     bar = tqdm(total=cfg.iterations, initial=it, disable=not progress, dynamic_ncols=True)
     radius = cfg.model.point_voxel
+    B = cfg.batch_size
     try:
         while it < cfg.iterations:
             t_it = time.perf_counter()
-            rng, ss, k = sampler.draw(it)
-            s = sample(ss, k, rng, cfg, reg)
-            s = TrainSample(s.src.to(cfg.device), s.tgt.to(cfg.device), s.T.to(cfg.device),
-                            s.overlaps.to(cfg.device), s.overlap, s.name)
-            loss, rec = compute_loss(net, s, cfg.point_pairs, cfg.point_loss_weight, radius)
             opt.zero_grad(set_to_none=True)
-            if loss.requires_grad and torch.isfinite(loss):
-                loss.backward()
+            # this rank's share of the step's pairs (all of them in one process); pair b of step `it` is
+            # the sampler's draw it * B + b, so B = 1 is the historical one-pair-per-step sequence
+            sums = torch.zeros(6, dtype=torch.float64)  # total, circle, point, n_pos, n_labels, pairs with a gradient
+            for b in range(ddp.rank, B, ddp.world):
+                rng, ss, k = sampler.draw(it * B + b)
+                s = sample(ss, k, rng, cfg, reg)
+                s = TrainSample(s.src.to(cfg.device), s.tgt.to(cfg.device), s.T.to(cfg.device),
+                                s.overlaps.to(cfg.device), s.overlap, s.name)
+                loss, rec = compute_loss(net, s, cfg.point_pairs, cfg.point_loss_weight, radius)
+                ok = bool(loss.requires_grad and torch.isfinite(loss))
+                if ok:
+                    (loss / B).backward()
+                sums += torch.tensor([rec.total, rec.circle, rec.point, rec.n_pos, rec.n_point_labels, float(ok)],
+                                     dtype=torch.float64)
+            ddp.sum_grads(params)
+            sums = ddp.sum_(sums.to(ddp.device)).cpu() if ddp.world > 1 else sums
+            if sums[5] > 0:
                 if cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
                 opt.step()
+            rec = LossRecord(float(sums[0] / B), float(sums[1] / B), float(sums[2] / B), int(sums[3]), int(sums[4]))
             it += 1
             if it % cfg.epoch_length == 0:
                 sched.step()
             elapsed += time.perf_counter() - t_it
-            logger.loss(it, sched.get_last_lr()[0], rec, elapsed)
+            if logger is not None:
+                logger.loss(it, sched.get_last_lr()[0], rec, elapsed)
             bar.update(1)
             bar.set_postfix(loss=f"{rec.total:.3f}", circle=f"{rec.circle:.3f}", point=f"{rec.point:.3f}",
                             best_rr="-" if best is None else f"{best.rr:.2f}")
             now = time.perf_counter()
             over = cfg.max_minutes > 0 and (now - t_session) / 60 >= cfg.max_minutes
-            if (now - t_val) / 60 >= cfg.val_minutes or it == cfg.iterations or over:
+            do_val = (now - t_val) / 60 >= cfg.val_minutes or it == cfg.iterations or over
+            do_ck = (now - t_ck) / 60 >= cfg.checkpoint_minutes or it == cfg.iterations or over
+            do_val, do_ck, over = ddp.decide([do_val, do_ck, over])
+            if do_val and ddp.main:
                 v = validate(net, val, keep, cfg, reg)
                 logger.val(it, v)
                 log(f"\nvalidation @ {it}: RR {v.rr:.3f} (10-30%: {v.rr_lo:.3f} n={v.n_lo}, >=30%: {v.rr_hi:.3f} "
@@ -332,16 +432,22 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
                 if v.better_than(best):
                     best = v
                     ship(v)
+            if do_val:
                 t_val = time.perf_counter()
-            if (now - t_ck) / 60 >= cfg.checkpoint_minutes or it == cfg.iterations or over:
+            if do_ck and ddp.main:
                 checkpoint.save(last_path, payload())
+            if do_ck:
                 t_ck = time.perf_counter()
             if over:
                 log(f"\nstopping after {cfg.max_minutes} minutes (resume with --resume)")
                 break
     finally:
         bar.close()
-        logger.close()
-    checkpoint.save(last_path, payload())
+        if logger is not None:
+            logger.close()
+    if ddp.main:
+        checkpoint.save(last_path, payload())
+    ddp.barrier()
+    ddp.close()
     return {"iteration": it, "best": None if best is None else dataclasses.asdict(best), "last": str(last_path),
             "best_path": str(best_path), "trainable_parameters": n_trainable, "elapsed_s": elapsed}
