@@ -23,6 +23,9 @@ from pathlib import Path
 import numpy as np
 
 STAGES = ("superpoints", "matching", "estimator", "gaussian_registration", "fine")
+# memory is tagged by the pipeline's events, and matching + the estimator run between the same two
+# (SuperpointGaussians of the target, then Correspondences): one memory column for both
+MEM_STAGES = ("superpoints", "matching+estimator", "gaussian_registration", "fine")
 
 
 def upsampled_pair(n: int):
@@ -65,7 +68,7 @@ def child(n: int) -> dict:
         if t == "PairLoaded":
             stage["now"] = "superpoints"
         elif t == "SuperpointGaussians" and ev.side == "tgt":
-            stage["now"] = "matching"
+            stage["now"] = "matching+estimator"
         elif t == "CoarsePose" and ev.method != "gaussian":
             stage["now"] = "gaussian_registration"
         elif t == "CoarsePose":
@@ -110,13 +113,15 @@ def main() -> int:
         print(f"{n}: {rows[-1]['wall_s']:.1f} s, peak {rows[-1]['peak_total_mb']:.0f} MB", file=sys.stderr)
     base = rows[0]
     print("| points / cloud | " + " | ".join(f"{s} s" for s in STAGES) + " | total s | total / points (vs first) "
-          "| peak MB per stage (" + ", ".join(STAGES) + ") | peak MB | RRE ° / RTE cm |")
+          "| peak MB per stage (" + ", ".join(MEM_STAGES) + ") | peak MB | RRE ° / RTE cm |")
     print("|---" * (len(STAGES) + 6) + "|")
+    # (the resident memory of the process, start-up included: the first row's is mostly torch, Open3D,
+    # numba and the network, loaded before any point)
     for r in rows:
         t = r["timings"]
         per = (t["total"] / r["points"]) / (base["timings"]["total"] / base["points"])
         print(f"| {r['points']:,} | " + " | ".join(f"{t.get(s, 0.0):.2f}" for s in STAGES)
-              + f" | {t['total']:.2f} | {per:.2f} | " + " / ".join(f"{r['peak_mb'].get(s, 0):.0f}" for s in STAGES)
+              + f" | {t['total']:.2f} | {per:.2f} | " + " / ".join(f"{r['peak_mb'].get(s, 0):.0f}" for s in MEM_STAGES)
               + f" | {r['peak_total_mb']:.0f} | {r['rre_deg']:.3f} / {r['rte_cm']:.3f} |")
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(rows, indent=1))

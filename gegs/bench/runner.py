@@ -181,10 +181,9 @@ class _Ray:
         except ImportError:
             raise GegsError("--ray needs Ray: pip install 'gegs[ray]'") from None
         if not ray.is_initialized():
-            if self.address in ("", "auto-local"):
-                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(address=self.address, log_to_driver=False)
+            # 'auto' (''): $RAY_ADDRESS, else a cluster `ray start` began on this machine, else a new local
+            # instance (ray.init's own order); an address: that cluster
+            ray.init(address=self.address or None, log_to_driver=False)
         remote = ray.remote(max_retries=self.retries, retry_exceptions=False)(bench_pair)
         futs = {remote.remote(*args): key for key, args in tasks}
         while futs:

@@ -110,7 +110,7 @@ def load(ref: PairRef) -> Pair:
         e = next((e for e in scene.entries if e.i == int(i) and e.j == int(j)), None)
         if e is None:
             raise InputError(scene.gt_log, f"no gt.log entry '{i} {j}'", expected="the entry the run listed", got="none")
-        pair = next(p for p in scene.pairs() if p.meta["tgt_fragment"] == int(i) and p.meta["src_fragment"] == int(j))
+        pair = scene.pair(e)
     elif ref.kind == "kitti":
         from gegs.data.kitti import KittiOdometry
 

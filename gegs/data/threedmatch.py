@@ -319,23 +319,27 @@ class Color3DMatchScene:
         Args:
             skip_adjacent: leave out pairs with ``|j - i| <= 1`` (the 3DMatch RR protocol).
         """
-        info = self.info
         for e in self.entries:
-            adjacent = is_adjacent(e.i, e.j)
-            if skip_adjacent and adjacent:
+            if skip_adjacent and is_adjacent(e.i, e.j):
                 continue
-            meta = {
-                "dataset": "Color3DMatch-style scene",
-                "scene": self.name,
-                "src_fragment": e.j,
-                "tgt_fragment": e.i,
-                "n_fragments": e.n,
-                "adjacent": adjacent,
-                "gt_kind": f'dataset_gt (gt.log entry "{e.i} {e.j} {e.n}")',
-                "frame": "fragment frames",
-                "has_rgb": True,
-            }
-            if info is not None and (e.i, e.j) in info:
-                meta["info"] = info[(e.i, e.j)].tolist()
-            yield Pair(self.load_cloud(e.j), self.load_cloud(e.i), log_entry_to_pair_T(e), meta,
-                       name=f"{self.name}_bin{e.j}_to_bin{e.i}")
+            yield self.pair(e)
+
+    def pair(self, e: LogEntry) -> Pair:
+        """The :class:`Pair` of one ``gt.log`` entry (see :meth:`pairs`); loads its two clouds."""
+        info = self.info
+        adjacent = is_adjacent(e.i, e.j)
+        meta = {
+            "dataset": "Color3DMatch-style scene",
+            "scene": self.name,
+            "src_fragment": e.j,
+            "tgt_fragment": e.i,
+            "n_fragments": e.n,
+            "adjacent": adjacent,
+            "gt_kind": f'dataset_gt (gt.log entry "{e.i} {e.j} {e.n}")',
+            "frame": "fragment frames",
+            "has_rgb": True,
+        }
+        if info is not None and (e.i, e.j) in info:
+            meta["info"] = info[(e.i, e.j)].tolist()
+        return Pair(self.load_cloud(e.j), self.load_cloud(e.i), log_entry_to_pair_T(e), meta,
+                    name=f"{self.name}_bin{e.j}_to_bin{e.i}")
