@@ -198,51 +198,67 @@ def test_summary_tables_hold_both_recalls_the_sweep_and_the_overlap_bins(serial_
     assert "RR rmse<0.2m" in md and "RR 15°/30cm" in md and "Table 1" in md and "Table 7" in md
 
 
-def test_process_pool_gives_the_serial_numbers_and_retries_a_pair_whose_worker_died(serial_run, tmp_path, monkeypatch):
-    refs, _, doc = serial_run
-    monkeypatch.setenv("GEGS_BENCH_CRASH_ONCE", refs[1].id)  # the worker running this pair dies once
-    monkeypatch.setenv("GEGS_BENCH_CRASH_FLAG", str(tmp_path / "crashed"))
-    out = tmp_path / "pool.json"
-    doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=R.executor("process", 2))
-    assert (tmp_path / "crashed").exists()  # it did die
+@pytest.fixture(scope="module")
+def pool_run(serial_run, tmp_path_factory):
+    """The same run on a 2-process pool, the worker running the second pair killed once (it exits)."""
+    refs, _, _ = serial_run
+    tmp = tmp_path_factory.mktemp("pool")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("GEGS_BENCH_CRASH_ONCE", refs[1].id)
+    mp.setenv("GEGS_BENCH_CRASH_FLAG", str(tmp / "crashed"))
+    try:
+        doc = R.run(refs, FAST, json_path=tmp / "pool.json", samples=[1000, 250], execute=R.executor("process", 2))
+    finally:
+        mp.undo()
+    return doc, tmp / "crashed"
+
+
+def test_process_pool_gives_the_serial_numbers_and_retries_a_pair_whose_worker_died(serial_run, pool_run):
+    _, _, doc = serial_run
+    doc2, crashed = pool_run
+    assert crashed.exists()  # the worker did die on that pair
     assert not [r for r in doc2["rows"] if r["error"]] and _key(doc2["rows"]) == _key(doc["rows"])
 
 
 @pytest.mark.slow
-def test_ray_gives_the_process_pool_numbers_and_survives_a_killed_worker(serial_run, tmp_path):
-    """A local Ray instance (2 CPUs) runs one task per pair; one worker process is SIGKILLed while it
-    runs a pair, and the run still ends with every pair done (Ray reruns the task), pair for pair equal
-    to the serial run."""
+def test_ray_gives_the_process_pool_numbers_and_survives_a_killed_worker(pair_dir, pool_run, tmp_path):
+    """``ray.init(num_cpus=2)``, then ``gegs bench --ray`` (the CLI, in this process: it joins that
+    instance) over the pairs; one Ray worker process is SIGKILLed while it runs a pair, and the run still
+    ends with every pair done (Ray reruns the task), pair for pair equal to the process pool's."""
     ray = pytest.importorskip("ray")
+    import threading
+
     import psutil
 
-    refs, _, doc = serial_run
+    from gegs.cli import main
+
+    doc_pool, _ = pool_run
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     killed: list[int] = []
+
+    def kill_one():
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            for p in psutil.process_iter(["pid", "cmdline"]):
+                if "ray::bench_pair" in " ".join(p.info["cmdline"] or []):
+                    time.sleep(0.5)  # mid-task
+                    p.kill()
+                    killed.append(p.info["pid"])
+                    return
+            time.sleep(0.1)
+
+    out = tmp_path / "ray.json"
+    t = threading.Thread(target=kill_one, daemon=True)
+    t.start()
     try:
-        import threading
-
-        def kill_one():
-            deadline = time.time() + 120
-            while time.time() < deadline and not killed:
-                for p in psutil.process_iter(["pid", "cmdline"]):
-                    cmd = " ".join(p.info["cmdline"] or [])
-                    if "ray::bench_pair" in cmd:
-                        time.sleep(0.5)  # mid-task
-                        p.kill()
-                        killed.append(p.info["pid"])
-                        return
-                time.sleep(0.1)
-
-        t = threading.Thread(target=kill_one, daemon=True)
-        t.start()
-        out = tmp_path / "ray.json"
-        doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=R.executor("ray"))
+        rc = main(["bench", str(pair_dir), "--methods", ",".join(FAST), "--samples", "1000,250", "--ray",
+                   "--json", str(out)])
         t.join(5)
     finally:
         ray.shutdown()
-    assert killed, "no Ray worker was seen running a pair"
-    assert not [r for r in doc2["rows"] if r["error"]] and _key(doc2["rows"]) == _key(doc["rows"])
+    assert rc == 0 and killed, "no Ray worker was seen running a pair"
+    doc = R.load_results(out)
+    assert not [r for r in doc["rows"] if r["error"]] and _key(doc["rows"]) == _key(doc_pool["rows"])
 
 
 # ------------------------------------------------------------------------------------- CLI, report
