@@ -205,7 +205,6 @@ class Pipeline:
                 m, est, patches, used = m2, est2, patches2, "fpfh"
                 ok, reason = ok2, f"{reason2} (training-free matcher; the learned one: {reason})"
         self._emit_matches(rid, pair, src, tgt, m)
-        match_metrics = self._match_metrics(pair, src, tgt, m) if pair.T_gt is not None else {}
         self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
         check()
@@ -229,7 +228,8 @@ class Pipeline:
         timings["total"] = time.perf_counter() - t_start
         self._startup_timing(timings)
         self._with_metrics(result, pair)
-        result.metrics.update(match_metrics)
+        if pair.T_gt is not None:  # after the timings: metrics are not the pipeline's work
+            result.metrics.update(self._match_metrics(pair, src, tgt, m))
         return result
 
     def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, lap, t: float):
