@@ -1,7 +1,8 @@
 """The benchmark report (``gegs bench ... --report DIR``): offline HTML, markdown tables, PNG plots.
 
 ``DIR/index.html`` is self-contained (styles inline, plots embedded as data URIs: it opens from disk,
-mailed or archived); ``DIR/tables.md`` has the same tables for a paper draft or an issue;
+mailed or archived); ``DIR/tables.md`` has the same tables for a paper draft or an issue; both end
+with one row per pair and method (errors, IR, PIR, seconds);
 ``DIR/plots/*.png`` the plots (RR vs overlap, cumulative RRE and RTE, seconds per stage per method);
 ``DIR/results.json`` a copy of the run (what ``gegs-app --bench DIR`` lists).
 
@@ -153,7 +154,16 @@ def write_report(doc: dict[str, Any], out_dir: str | Path, app: str = DEFAULT_AP
         link = open_link(app, run, f["pair"], f["method"])
         fail_md.append(f"| {f['method']} | {f['pair']} | {f['why']} | {_n(f.get('rre_deg'))} | "
                        f"{_n(f.get('rte_m'), 100)} | [open]({link}) |")
-    (out / "tables.md").write_text(head + md + "\n" + "\n".join(fail_md) + "\n")
+    per_md = ["", "## Every pair", "", "| pair | method | overlap | RRE ° | RTE cm | RMSE cm | IR | PIR | RR 15°/30cm | s total | error |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "@ransac" in r["method"]:
+            continue
+        per_md.append(f"| {r['pair']} | {r['method']} | {_n(r.get('overlap'), 100)} | {_n(r.get('rre_deg'))} | "
+                      f"{_n(r.get('rte_m'), 100)} | {_n(r.get('rmse_m'), 100)} | {_n(r.get('ir'), 100)} | "
+                      f"{_n(r.get('pir'), 100)} | {'yes' if r.get('success') else 'no'} | "
+                      f"{_n((r.get('seconds') or {}).get('total'))} | {r.get('error') or ''} |")
+    (out / "tables.md").write_text(head + md + "\n" + "\n".join(fail_md) + "\n" + "\n".join(per_md) + "\n")
     plots = _plots(rows, methods)
     for name, png in plots.items():
         (out / "plots" / name).write_bytes(png)
@@ -179,11 +189,13 @@ RRE &lt; 15° and RTE &lt; 30 cm. IR / FMR / PIR on each method's own correspond
 <h2>Failures and worst 10%</h2><p>Each link opens the pair in the debugger as a job with the benchmark's exact
 config (start it with <code>gegs-app --bench {html.escape(str(out))}</code>).</p>
 <table id="failures"><thead><tr><th>method</th><th>pair</th><th>why</th><th>RRE °</th><th>RTE cm</th><th></th></tr></thead>
-<tbody>{frows}</tbody></table></body></html>"""
+<tbody>{frows}</tbody></table>
+<details id="every-pair"><summary>Every pair ({len([r for r in rows if "@ransac" not in r["method"]])} rows)</summary>
+{_table_html(chr(10).join(per_md[2:]))}</details></body></html>"""
     (out / "index.html").write_text(page)
     return out / "index.html"
 
 
 def _n(v, scale=1.0) -> str:
-    return "-" if v is None else f"{v * scale:.2f}"
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.2f}"
 
