@@ -42,6 +42,7 @@ from gegs.events import (
     RenderViews,
     SuperpointGaussians,
 )
+from gegs.geometry.se3 import apply
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
@@ -154,8 +155,7 @@ class RerunRecorder:
                                      colors=_u8(ev.rgb), fill_mode=rr.components.FillMode.Solid))
 
     def _log_corr(self, ev: Correspondences) -> None:
-        R, t = self._T_coarse[:3, :3], self._T_coarse[:3, 3]
-        a = np.asarray(ev.src_xyz, np.float64) @ R.T + t
+        a = apply(self._T_coarse, np.asarray(ev.src_xyz, np.float64))
         b = np.asarray(ev.tgt_xyz, np.float64)
         strips = np.stack([a, b], axis=1).astype(np.float32)  # (K, 2, 3)
         self.rec.log(f"world/correspondences/{ev.kind}",
