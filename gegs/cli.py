@@ -306,6 +306,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
+    from gegs.bench.methods import DEFAULT_METHODS as BENCH_METHODS  # light: numpy and gegs.types
+
     p = argparse.ArgumentParser(prog="gegs", description="GeGS-PCR colored point-cloud registration")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -347,7 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("sources", nargs="*", metavar="SPEC",
                    help="PAIR.npz, a folder of them, shared (default: the real dataset-GT pairs + 7scenes-val), "
                         "7scenes-val, 7scenes, rgbd:FOLDER, synth[:N], 3dmatch:ROOT, 3dlomatch:ROOT, kitti:ROOT[:PAIRS.txt]")
-    s.add_argument("--methods", default=",".join(__import__("gegs.bench.methods", fromlist=["DEFAULT_METHODS"]).DEFAULT_METHODS),
+    s.add_argument("--methods", default=",".join(BENCH_METHODS),
                    help="comma-separated: gegs, gegs_fpfh, gegs_coarse, gegs_no_gaussian, gegs_ransac, gegs_photo, "
                         "gegs_no_photo, gegs_no_polish, fpfh_ransac, ransac_cicp, ransac_gicp")
     s.add_argument("--samples", default="", help="RANSAC sample sweep on each method's correspondences (Table 1), "
