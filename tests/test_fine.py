@@ -10,7 +10,7 @@ from gegs.geometry.se3 import hat, perturb, se3_exp, so3_exp
 from gegs.metrics import rre, rte
 from gegs.pipeline import Pipeline
 from gegs.registration import fine as F
-from gegs.render.cameras import look_at, overlap_points, overlap_views
+from gegs.render.cameras import look_at_world_to_cam, overlap_points, overlap_views
 
 
 def test_se3_exp_matches_matrix_exponential():
@@ -28,7 +28,7 @@ def test_se3_exp_matches_matrix_exponential():
 
 def test_look_at_puts_the_target_on_the_optical_axis():
     eye, target = np.array([1.0, 2.0, -3.0]), np.array([0.2, 0.1, 0.5])
-    V = look_at(eye, target)
+    V = look_at_world_to_cam(eye, target)
     assert np.linalg.det(V[:3, :3]) == pytest.approx(1.0)
     p = V[:3, :3] @ target + V[:3, 3]
     assert p[2] > 0 and abs(p[0]) < 1e-9 and abs(p[1]) < 1e-9
@@ -279,7 +279,10 @@ def test_opacity_normalized_color_removes_most_of_the_photometric_bias_at_the_ex
 def test_photometric_normal_equations_kernel_matches_the_numpy_form(icl):
     """The numba pass over the pixels (H and g of eq. 10's Jacobian) equals the whole-array numpy form,
     borders (one-sided gradients), several views and per-view exposure gains included."""
-    from gegs.registration._photo_kernel import photometric_normal_equations, photometric_normal_equations_numpy
+    from gegs.registration._photo_kernel import (
+        photometric_normal_equations,
+        photometric_normal_equations_numpy,
+    )
 
     s = RegistrationConfig().fine
     s = type(s)(**{**s.__dict__, "levels": (0.02,), "iterations": (1,), "photometric": "on", "photo_levels": "all"})

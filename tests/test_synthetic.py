@@ -16,7 +16,7 @@ from gegs.data.synthetic import (
     SynthConfig,
     demo_pair,
     is_eval_seed,
-    look_at,
+    look_at_cam_to_world,
     make_pair,
     make_scene,
     scan,
@@ -70,7 +70,7 @@ def test_scan_is_deterministic_and_in_camera_frame() -> None:
     scene = make_scene(3, cfg)
     Lx, Ly, _ = scene.size
     eye = np.array([Lx / 2, Ly / 2, 1.5])
-    pose = look_at(eye, eye + np.array([1e-3, 0.0, -1.0]))
+    pose = look_at_cam_to_world(eye, eye + np.array([1e-3, 0.0, -1.0]))
     intr = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)  # narrow enough to see only the floor
     a = scan(scene, pose, intr, np.random.default_rng(0), cfg)
     b = scan(scene, pose, intr, np.random.default_rng(0), cfg)

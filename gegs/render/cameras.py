@@ -31,7 +31,7 @@ class Views:
     distance: float
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+def look_at_world_to_cam(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
     """World -> camera matrix of a camera at ``eye`` looking at ``target`` (OpenCV: x right, y down,
     z forward), with world ``up`` (default -y, the OpenCV camera convention of RGB-D frames) on top."""
     z = np.asarray(target, float) - np.asarray(eye, float)
@@ -110,5 +110,5 @@ def overlap_views(
     for k in range(max(n_views, 1) - 1):
         phi = 2 * np.pi * k / max(n_views - 1, 1)
         dirs.append(np.cos(t) * a + np.sin(t) * (np.cos(phi) * p + np.sin(phi) * q))
-    V = np.stack([look_at(c + dist * d, c) for d in dirs[:n_views]])
+    V = np.stack([look_at_world_to_cam(c + dist * d, c) for d in dirs[:n_views]])
     return Views(V, np.repeat(K[None], len(V), 0), size, size, c, dist)
