@@ -19,30 +19,30 @@ from numba import njit, prange
 
 
 @njit(cache=True, inline="always")
-def _grad(I, v, y, x, c, H, W):
+def _grad(img, v, y, x, c, H, W):
     if W == 1:
         gx = 0.0
     elif x == 0:
-        gx = I[v, y, 1, c] - I[v, y, 0, c]
+        gx = img[v, y, 1, c] - img[v, y, 0, c]
     elif x == W - 1:
-        gx = I[v, y, W - 1, c] - I[v, y, W - 2, c]
+        gx = img[v, y, W - 1, c] - img[v, y, W - 2, c]
     else:
-        gx = 0.5 * (I[v, y, x + 1, c] - I[v, y, x - 1, c])
+        gx = 0.5 * (img[v, y, x + 1, c] - img[v, y, x - 1, c])
     if H == 1:
         gy = 0.0
     elif y == 0:
-        gy = I[v, 1, x, c] - I[v, 0, x, c]
+        gy = img[v, 1, x, c] - img[v, 0, x, c]
     elif y == H - 1:
-        gy = I[v, H - 1, x, c] - I[v, H - 2, x, c]
+        gy = img[v, H - 1, x, c] - img[v, H - 2, x, c]
     else:
-        gy = 0.5 * (I[v, y + 1, x, c] - I[v, y - 1, x, c])
+        gy = 0.5 * (img[v, y + 1, x, c] - img[v, y - 1, x, c])
     return gx, gy
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _accumulate(I, D, omega, r, Ks, viewmats, a, inv_sigma, min_weight):
+def _accumulate(img, D, omega, r, Ks, viewmats, a, inv_sigma, min_weight):
     """Per image row: the 21 upper-triangle entries of H and the 6 of g (summed by the caller)."""
-    V, H, W, C = I.shape
+    V, H, W, C = img.shape
     acc = np.zeros((V * H, 27))
     for row in prange(V * H):
         v = row // H
@@ -66,7 +66,7 @@ def _accumulate(I, D, omega, r, Ks, viewmats, a, inv_sigma, min_weight):
             a0, a1 = fx / z, fx * X0 / (z * z)
             b0, b1 = fy / z, fy * X1 / (z * z)
             for c in range(C):
-                gx, gy = _grad(I, v, y, x, c, H, W)
+                gx, gy = _grad(img, v, y, x, c, H, W)
                 # q = gx * (d u / d x_world) + gy * (d v / d x_world)
                 q0 = gx * (a0 * R[0, 0] - a1 * R[2, 0]) + gy * (b0 * R[1, 0] - b1 * R[2, 0])
                 q1 = gx * (a0 * R[0, 1] - a1 * R[2, 1]) + gy * (b0 * R[1, 1] - b1 * R[2, 1])
