@@ -7,9 +7,9 @@
 - ``GET /bench/open?run=&pair=&method=``: a page that posts the request below (a GET must not create
   a job: a cross-site ``<img>`` could; the page's own POST carries this server's Origin).
 - ``POST /bench/open``: loads the pair from the run's recipe (``gegs.bench.sources.load``), saves it
-  as an uploaded pair named ``<pair> (<method>)``, submits a job with the exact config that method ran
-  with in the benchmark (baselines have none: the job uses GeGS's defaults and says so in its name),
-  and redirects to the job's page.
+  as an uploaded pair named by its id in the run, submits a job with the exact config that method ran
+  with in the benchmark (a baseline has none: the job runs GeGS's defaults on the pair the baseline
+  failed), and redirects to the job's page.
 
 Only runs named at start-up are read (the server opens no path a client names); run, pair and method
 must be ones the run's JSON lists.
@@ -137,7 +137,9 @@ async def bench_open(request: Request, run: str = Form(..., max_length=200), pai
     doc = _runs(request).doc(run)
     ref = PairRef.from_dict(_check(doc, pair, method))
     config = doc["meta"].get("method_configs", {}).get(method)
-    label = f"{pair} ({method})" if config is not None else f"{pair} (GeGS defaults; the run's {method} is a baseline)"
+    # the pair's name is the run's pair id alone: one pair opened for two methods is one upload (the
+    # store keys uploads by content and keeps the first name), and the job's config says the method
+    label = pair
     try:
         p = await run_in_threadpool(load, ref)
     except (GegsError, OSError) as e:

@@ -432,8 +432,9 @@ def test_benchmark_report_opens_offline_and_a_failure_link_opens_its_job(browser
         page.goto(f"{base}/bench")
         assert "run1" in page.inner_text("h2")
         link = page.locator("table.failures a.open", has_text="open").first
-        row = link.locator("xpath=ancestor::tr").inner_text()
-        assert "gegs_coarse" in row or "fpfh_ransac" in row
+        tr = link.locator("xpath=ancestor::tr")
+        row, pair_id = tr.inner_text(), tr.locator("td").nth(1).inner_text()
+        assert ("gegs_coarse" in row or "fpfh_ransac" in row) and pair_id.startswith("pairs/")
         link.click()
         page.wait_for_url("**/?job=*", timeout=60_000)
         job_id = page.url.split("job=")[1].split("&")[0]
@@ -444,7 +445,8 @@ def test_benchmark_report_opens_offline_and_a_failure_link_opens_its_job(browser
         page.wait_for_selector("#job:not([hidden])", timeout=30_000)
         page.frame_locator("#scene").locator("canvas").first.wait_for(timeout=60_000)
         _wait(lambda: _scene(base, job_id)["clients"] >= 1, what="the opened job's scene to connect")
-        assert "(" in page.inner_text("#job-title") or job_id in page.inner_text("#job-title")
+        # the job runs on the pair the run named, by that name (the timeline's first line names the pair)
+        _wait(lambda: f"pair {pair_id}:" in page.inner_text("#timeline"), what="the benchmark pair's name on the page")
         page.screenshot(path=str(SCREENSHOTS / "bench_open_job.png"))
     assert not errors, errors
     page.close()
