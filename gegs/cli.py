@@ -237,7 +237,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from gegs.bench.runner import executor, print_progress
     from gegs.bench.summary import markdown_tables
 
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    methods = list(bench.METHODS) if args.methods.strip() == "all" else [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in bench.METHODS:
             raise GegsError(f"--methods: unknown method {m!r} (expected some of {', '.join(bench.METHODS)})")
@@ -351,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "7scenes-val, 7scenes, rgbd:FOLDER, synth[:N], 3dmatch:ROOT, 3dlomatch:ROOT, kitti:ROOT[:PAIRS.txt]")
     s.add_argument("--methods", default=",".join(BENCH_METHODS),
                    help="comma-separated: gegs, gegs_fpfh, gegs_coarse, gegs_no_gaussian, gegs_ransac, gegs_photo, "
-                        "gegs_no_photo, gegs_no_polish, fpfh_ransac, ransac_cicp, ransac_gicp")
+                        "gegs_no_photo, gegs_no_polish, fpfh_ransac, ransac_cicp, ransac_gicp; or all")
     s.add_argument("--samples", default="", help="RANSAC sample sweep on each method's correspondences (Table 1), "
                                                 "e.g. 5000,2500,1000,500,250")
     s.add_argument("--data", help="shared data folder (default: $GEGS_SHARED_DATA or ../shared/data)")

@@ -267,6 +267,9 @@ def test_cli_writes_the_report_and_names_a_bad_method(pair_dir, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "gegs.cli", "bench", str(pair_dir), "--methods", "gegs,nope"],
                          capture_output=True, text=True, env=env, timeout=120)
     assert bad.returncode != 0 and "unknown method 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+    every = subprocess.run([sys.executable, "-m", "gegs.cli", "bench", str(pair_dir / "missing.npz"), "--methods", "all"],
+                           capture_output=True, text=True, env=env, timeout=120)  # 'all' passes; the file does not
+    assert every.returncode == 2 and "missing.npz: pair file not found" in every.stderr, every.stderr
     rep = tmp_path / "rep"
     ok = subprocess.run([sys.executable, "-m", "gegs.cli", "bench", str(pair_dir / "small_0.npz"), str(pair_dir / "unrelated.npz"),
                          "--methods", "gegs_coarse,fpfh_ransac", "--executor", "serial", "--report", str(rep)],
