@@ -171,13 +171,9 @@ APP_DEFAULTS: dict[str, Any] = {"fine": {"record_renders": True}}  # the debugge
 
 def with_app_defaults(config: dict[str, Any]) -> dict[str, Any]:
     """``config`` over the app's defaults (a nested merge; what the user gave wins)."""
-    def merge(a: dict, b: dict) -> dict:
-        out = dict(a)
-        for k, v in b.items():
-            out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-        return out
+    from gegs.config import merge_overrides
 
-    return merge(APP_DEFAULTS, config) if isinstance(config, dict) else config
+    return merge_overrides(APP_DEFAULTS, config) if isinstance(config, dict) else config
 
 
 def _server_side_only(config: dict[str, Any]) -> str | None:

@@ -82,7 +82,7 @@ def bench_index(request: Request) -> str:
                      + (f" — <a href='/bench/{html.escape(name)}/report'>full report</a>" if runs.runs[name][1] else "")
                      + "</p>")
         parts.append(_table_html(markdown_tables([r for r in doc["rows"] if "@ransac" not in r["method"]],
-                                                 meta["methods"]).split("\n\nRANSAC")[0]))
+                                                 meta["methods"])))
         rows = "".join(
             f"<tr><td>{html.escape(f['method'])}</td><td>{html.escape(f['pair'])}</td><td>{html.escape(f['why'])}</td>"
             f"<td><a class='open' href='{html.escape(_open_href(name, f['pair'], f['method']))}'>open</a></td></tr>"

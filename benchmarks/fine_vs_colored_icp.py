@@ -48,6 +48,10 @@ def pairs(root: Path, only: str):
             yield make_pair(overlap=0.3 + 0.3 * k / 9, seed=9000 + k)
 
 
+def worse_than_coarse(row: dict, variant: str) -> bool:
+    return row[variant][0] > row["coarse"][0] or row[variant][1] > row["coarse"][1]
+
+
 def err(T, T_gt) -> tuple[float, float]:
     return float(rre(T, T_gt)), float(rte(T, T_gt) * 100)
 
@@ -70,7 +74,9 @@ def main() -> int:
     coarse_cfg.fine.enabled = False
     coarse_pipe = Pipeline(coarse_cfg)
     rows = []
+    by_name = {}  # the pairs, for the ground-truth check at the end (a synthetic one takes seconds to make)
     for pair in pairs(root, args.only):
+        by_name[pair.name] = pair
         row: dict = {"pair": pair.name}
         c = coarse_pipe.run(pair)
         row["coarse"] = err(c.transform, pair.T_gt)
@@ -103,17 +109,15 @@ def main() -> int:
         worse = [r["pair"] for r in rows if r[name][0] > r["cicp"][0] + 0.01 or r[name][1] > r["cicp"][1] + 0.05]
         print(f"\n{name}: worse than RANSAC + colored ICP (tolerance 0.01 deg / 0.05 cm) on {len(worse)} of "
               f"{len(rows)}: {', '.join(worse) or '-'}; median RTE {np.median([r[name][1] for r in rows]):.3f} cm; "
-              f"worse than its coarse start on {sum(r[name][1] > r['coarse'][1] or r[name][0] > r['coarse'][0] for r in rows)}; "
+              f"worse than its coarse start on {sum(worse_than_coarse(r, name) for r in rows)}; "
               f"fine s median {np.median([r[f'{name} s'] for r in rows]):.2f} (colored ICP from the same start "
               f"{np.median([r['cicp@coarse s'] for r in rows]):.2f}), slower than it on "
               f"{sum(r[f'{name} s'] > r['cicp@coarse s'] for r in rows)} of {len(rows)}")
     # where a variant ends worse than its coarse start: is the ground truth itself the better fit?
     # (how tightly each pose lays the source on the target, 1 cm grid, the polish's GT-free judge)
-    by_name = {p.name: p for p in pairs(root, args.only)} if any(
-        r[v][0] > r["coarse"][0] or r[v][1] > r["coarse"][1] for r in rows for v in variants) else {}
     for r in rows:
         for v in variants:
-            if r[v][0] > r["coarse"][0] or r[v][1] > r["coarse"][1]:
+            if worse_than_coarse(r, v):
                 p = by_name[r["pair"]]
                 sx, sc = voxel_downsample(p.src.xyz, p.src.colors_or_grey(), 0.01)
                 tx, tc = voxel_downsample(p.tgt.xyz, p.tgt.colors_or_grey(), 0.01)

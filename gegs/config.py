@@ -349,6 +349,16 @@ class RegistrationConfig:
         return self
 
 
+def merge_overrides(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``, nested blocks merged key by key (what ``over`` sets wins); neither is
+    changed. Config dicts are layered this way: the app's defaults under a job's, a benchmark method's
+    switch over the user's overrides."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_overrides(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def _from_dict(cls, d: dict, prefix: str):
     if not isinstance(d, dict):
         raise ConfigError(f"config{prefix}: expected an object, got {type(d).__name__}")

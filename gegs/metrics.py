@@ -79,13 +79,16 @@ def rmse_gt_corr(
     T_gt: np.ndarray,
     radius: float = GT_CORR_RADIUS,
     literal: bool = False,
+    gt_corr: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> float:
     """RMSE over ground-truth correspondences, eq. 27.
 
     Field reading (default): ``sqrt(mean ||T_est p - T_gt p||^2)`` over C*. ``literal=True`` uses the
     paper's ``||T_est p_i - q_j||`` with q_j the matched target point. Returns ``inf`` when C* is empty.
+    ``gt_corr``: C* as :func:`gt_correspondences` returns it, when the caller scores several poses of
+    one pair (it depends on the pair alone).
     """
-    si, tj = gt_correspondences(src_xyz, tgt_xyz, T_gt, radius)
+    si, tj = gt_corr if gt_corr is not None else gt_correspondences(src_xyz, tgt_xyz, T_gt, radius)
     if len(si) == 0:
         return float("inf")
     p = np.asarray(src_xyz, dtype=np.float64)[si]
@@ -198,14 +201,15 @@ def evaluate_pose(
     src_xyz: np.ndarray | None = None,
     tgt_xyz: np.ndarray | None = None,
     info: np.ndarray | None = None,
+    gt_corr: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PoseMetrics:
     """All per-pair pose metrics. RMSE from ``info`` (3DMatch protocol) when given, else over
-    ground-truth correspondences when the clouds are given, else None."""
+    ground-truth correspondences when the clouds are given (``gt_corr``: those, precomputed), else None."""
     rmse: float | None = None
     if info is not None:
         rmse = rmse_info(T_est, T_gt, info)
     elif src_xyz is not None and tgt_xyz is not None:
-        rmse = rmse_gt_corr(src_xyz, tgt_xyz, T_est, T_gt)
+        rmse = rmse_gt_corr(src_xyz, tgt_xyz, T_est, T_gt, gt_corr=gt_corr)
     return PoseMetrics(
         rre_deg=rre(T_est, T_gt),
         rte_m=rte(T_est, T_gt),

@@ -22,7 +22,6 @@ FPFH's voxelization + features), ``pose`` (the estimator: LGR or RANSAC, and eq.
 
 from __future__ import annotations
 
-import copy
 import json
 import time
 from collections.abc import Callable
@@ -70,21 +69,14 @@ class MethodRun:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = copy.deepcopy(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
-    return out
-
-
 def method_config(method: str, config: dict | None = None) -> dict[str, Any]:
     """The full RegistrationConfig (as a dict) a GeGS method runs with: the user's overrides, then the
     method's switch. What the debugger's "open" uses to rerun the pair exactly."""
-    from gegs.config import RegistrationConfig
+    from gegs.config import RegistrationConfig, merge_overrides
 
     if method not in GEGS_SWITCHES:
         raise ValueError(f"{method!r} is not a GeGS method")
-    return RegistrationConfig.from_dict(_merge(config or {}, GEGS_SWITCHES[method])).to_dict()
+    return RegistrationConfig.from_dict(merge_overrides(config or {}, GEGS_SWITCHES[method])).to_dict()
 
 
 class _Points:
@@ -94,7 +86,9 @@ class _Points:
         self.src = self.tgt = self.scores = None
 
     def __call__(self, ev) -> None:
-        if type(ev).__name__ == "Correspondences" and ev.kind == "point":
+        from gegs.events import Correspondences
+
+        if isinstance(ev, Correspondences) and ev.kind == "point":
             self.src, self.tgt, self.scores = ev.src_xyz, ev.tgt_xyz, ev.scores
 
 
@@ -126,11 +120,28 @@ def _gegs_runner(method: str, config: dict | None) -> Callable[[Pair], MethodRun
     return run
 
 
+_LAST_RANSAC: list = [None, None]  # [weakref to the pair, its FPFH + RANSAC result]
+
+
+def _fpfh_ransac_once(pair: Pair):
+    """Open3D FPFH + RANSAC of ``pair``, computed once for the baselines that start from it (the ICPs
+    refine the very pose ``fpfh_ransac`` reports, and each costs its own RANSAC no second time)."""
+    import weakref
+
+    from gegs.baselines import fpfh_ransac
+
+    ref, res = _LAST_RANSAC
+    if ref is None or ref() is not pair:
+        res = fpfh_ransac(pair.src, pair.tgt, with_correspondences=True)
+        _LAST_RANSAC[:] = [weakref.ref(pair), res]
+    return res
+
+
 def _baseline_runner(method: str) -> Callable[[Pair], MethodRun]:
-    from gegs.baselines import colored_icp, fpfh_ransac, generalized_icp
+    from gegs.baselines import colored_icp, generalized_icp
 
     def run(pair: Pair) -> MethodRun:
-        ra = fpfh_ransac(pair.src, pair.tgt, with_correspondences=True)
+        ra = _fpfh_ransac_once(pair)
         sec = {"model": ra.seconds_features, "pose": ra.seconds - ra.seconds_features, "fine": 0.0}
         T, extra = ra.T, {"ransac_fitness": ra.fitness}
         if method == "ransac_cicp":

@@ -76,9 +76,8 @@ def _plots(rows: list[dict], methods: list[str]) -> dict[str, bytes]:
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
     save(fig, "error_cdf.png")
+    # one row a method: the "all" group, or the only group there is
     summ = [s for s in summarize(base, methods) if s["group"] == "all"] or summarize(base, methods)
-    seen = set()
-    summ = [s for s in summ if not (s["method"] in seen or seen.add(s["method"]))]
     if summ:
         fig, ax = plt.subplots(figsize=(6.4, 0.5 + 0.4 * len(summ)))
         left = np.zeros(len(summ))

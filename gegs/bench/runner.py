@@ -32,15 +32,18 @@ from gegs.errors import GegsError
 FORMAT = "gegs-bench/1"
 
 
-def evaluate(ref: PairRef, pair, method: str, run: MethodRun | None, error: str = "") -> dict[str, Any]:
-    """One result row: errors against the ground truth, IR / PIR on the method's correspondences, seconds."""
+def evaluate(ref: PairRef, pair, method: str, run: MethodRun | None, error: str = "",
+             gt_corr: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    """One result row: errors against the ground truth, IR / PIR on the method's correspondences, seconds.
+    ``gt_corr``: the pair's ground-truth correspondences (the RMSE's set), when scoring several poses."""
     row: dict[str, Any] = {"pair": ref.id, "dataset": ref.dataset, "bin": ref.bin, "overlap": ref.overlap,
                            "method": method, "error": error}
     if run is None:
         return row
     T, T_gt = np.asarray(run.T, np.float64), pair.T_gt
     info = pair.meta.get("info")
-    pm = metrics.evaluate_pose(T, T_gt, pair.src.xyz, pair.tgt.xyz, info=np.asarray(info) if info is not None else None)
+    pm = metrics.evaluate_pose(T, T_gt, pair.src.xyz, pair.tgt.xyz, info=np.asarray(info) if info is not None else None,
+                               gt_corr=gt_corr)
     ir = None
     if run.correspondences is not None:
         ir = metrics.inlier_ratio(run.correspondences[0], run.correspondences[1], T_gt)
@@ -68,13 +71,16 @@ def bench_pair(ref_d: dict[str, Any], methods: list[str], config: dict | None, s
         return [evaluate(ref, None, m, None, f"could not load the pair: {e}") for m in methods]
     rows = []
     swept: list[tuple[np.ndarray, np.ndarray]] = []  # correspondences already swept on this pair
+    # the RMSE's ground-truth correspondences depend on the pair alone: found once, not once a pose
+    gt_corr = None if pair.meta.get("info") is not None else metrics.gt_correspondences(pair.src.xyz, pair.tgt.xyz,
+                                                                                         pair.T_gt)
     for m in methods:
         try:
             run = cached_runner(m, config if m in GEGS_SWITCHES else None)(pair)
         except Exception as e:  # one method failing on one pair is a result, not the end of the run
             rows.append(evaluate(ref, pair, m, None, f"{type(e).__name__}: {e}"))
             continue
-        rows.append(evaluate(ref, pair, m, run))
+        rows.append(evaluate(ref, pair, m, run, gt_corr=gt_corr))
         c = run.correspondences
         if samples and c is not None and len(c[0]) >= 3 and not any(
                 len(a) == len(c[0]) and np.array_equal(a, c[0]) and np.array_equal(b, c[1]) for a, b in swept):
@@ -83,7 +89,7 @@ def bench_pair(ref_d: dict[str, Any], methods: list[str], config: dict | None, s
             swept.append(c)
             for n, (T, sec) in sweep(c, tuple(samples)).items():
                 rows.append(evaluate(ref, pair, f"{m}@ransac{n}", MethodRun(T, {"model": 0.0, "pose": sec, "fine": 0.0,
-                                                                                 "total": sec})))
+                                                                                 "total": sec}), gt_corr=gt_corr))
     return rows
 
 

@@ -204,7 +204,8 @@ def _per_bin(refs: list[PairRef], per_bin: int | None) -> list[PairRef]:
         sel = sorted((r for r in refs if r.bin == b), key=lambda r: r.overlap or 0.0)
         idx = np.unique(np.linspace(0, len(sel) - 1, min(per_bin, len(sel))).round().astype(int))
         out += [sel[k] for k in idx]
-    return sorted(out, key=lambda r: refs.index(r))
+    pos = {r.id: k for k, r in enumerate(refs)}
+    return sorted(out, key=lambda r: pos[r.id])
 
 
 def rgbd_refs(folder: Path, dataset: str, frames: tuple[int, int] | None = None, stride: int = RGBD_STRIDE,

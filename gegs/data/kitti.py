@@ -41,7 +41,7 @@ def _rows(path: Path, n: int, what: str) -> list[np.ndarray]:
         if not line.strip():
             continue
         try:
-            v = np.array([float(x) for x in line.split()[-n:]], dtype=np.float64)
+            v = np.array([float(x) for x in line.split()], dtype=np.float64)
         except ValueError:
             raise InputError(path, f"line {ln}: not numbers", field=what, expected=f"{n} numbers",
                              got=line[:80]) from None

@@ -41,7 +41,7 @@ class PolishResult:
 def colored_icp_polish(src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray,
                        T0: np.ndarray, voxel: float = 0.01, iterations: int = 30, geo_tolerance: float = 0.05,
                        color_tolerance: float = 0.001, n_samples: int = 20_000,
-                       margin_voxels: float = 4.0, relative: float = 1e-6) -> PolishResult:
+                       margin_voxels: float = 4.0) -> PolishResult:
     """One scale of Open3D colored ICP from ``T0`` (correspondences within ``voxel``), then the judge.
 
     Both clouds are first cropped to their overlap at ``T0`` (points within ``margin_voxels * voxel`` of
@@ -81,7 +81,7 @@ def colored_icp_polish(src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.nda
     try:
         out = reg.registration_colored_icp(
             clouds[0], clouds[1], voxel, T0, reg.TransformationEstimationForColoredICP(),
-            reg.ICPConvergenceCriteria(relative_fitness=relative, relative_rmse=relative, max_iteration=iterations))
+            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations))
         T1 = np.asarray(out.transformation, dtype=np.float64).copy()
     except RuntimeError as e:  # Open3D raises when no correspondence is within the radius
         return PolishResult(T0, False, T0, np.nan, np.nan, np.nan, np.nan, time.perf_counter() - t0, f"colored ICP: {e}")

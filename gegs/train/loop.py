@@ -404,7 +404,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
                 sums += torch.tensor([rec.total, rec.circle, rec.point, rec.n_pos, rec.n_point_labels, float(ok)],
                                      dtype=torch.float64)
             ddp.sum_grads(params)
-            sums = ddp.sum_(sums.to(ddp.device)).cpu() if ddp.world > 1 else sums
+            sums = ddp.sum_(sums.to(ddp.device)).cpu()
             if sums[5] > 0:
                 if cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
