@@ -1,18 +1,22 @@
-"""Learned GeGS-PCR matcher vs the training-free matcher (issue #9's table), measured in one run.
+"""Learned GeGS-PCR matcher vs the training-free matcher vs Open3D FPFH + RANSAC, measured in one run,
+on the report split (issue #20): nothing here chose a checkpoint, a threshold or a design.
 
-Pairs:
-- validation: every pair among 7-Scenes redkitchen frames 400..495 (every 5th frame) whose
-  3DMatch-convention overlap (full-resolution points at 2.5 cm, 3.75 cm radius, smaller side) is at
-  least 10%, split into >= 30% and 10-30%. The network never trains on frames >= 400;
-- synthetic evaluation seeds (>= 9000) at overlaps 0.15 and 0.4;
-- the shared pairs from other scenes (ICL-NUIM living room, Open3D fragments, 3DMatch demo pairs
-  without color): generalization beyond the kitchen the network trains on.
+Pairs (bins):
+- ``7S report >=30%`` / ``7S report 10-30%``: every pair among 7-Scenes redkitchen frames 450..499 (every
+  ``--stride``-th frame, default 3) with 3DMatch-convention overlap >= 10% (full-resolution points at
+  2.5 cm, 3.75 cm radius, smaller side). Training uses frames 0-399; 400-449 choose checkpoints.
+- ``unseen: ICL-NUIM``: the living room the network never saw (a rendered scene, another camera):
+  pairs among the 26 frames of ``icl_nuim_livingroom1/clean_micro`` with overlap 10-95% (the Open3D
+  pipeline's trajectory as ground truth), and the shared ICL-NUIM pairs (dataset or pseudo GT).
+- ``unseen: Open3D``: the Open3D feature-matching fragments (another room, another sensor, 5 cm).
+- ``synth 0.15`` / ``synth 0.40``: synthetic evaluation seeds 9000.. (never trained on or selected on).
 
-Both matchers run the same coarse stage (LGR, eq. 6-9) with the fine stage off, interleaved per pair.
-Per bin: IR (point matches within 10 cm, eq. 25), FMR (IR >= 5%), RR (RRE < 15 deg and RTE < 30 cm),
-median RRE / RTE over all pairs of the bin, PIR (superpoint matches whose patches have a point pair
-within 5 cm, eq. 29), and the model time (the pipeline's "matching" stage: features + network +
-matching; for fpfh, FPFH + color descriptors + matching).
+Methods, interleaved per pair: ``learned`` and ``fpfh`` (the pipeline's coarse stage: LGR, eq. 6-9, fine
+stage off, ``matcher_fallback`` off so a row is what that matcher did) and ``o3d`` (Open3D FPFH + RANSAC,
+tutorial settings, 5 cm). Per bin: IR (point matches within 10 cm, eq. 25), FMR (IR >= 5%), RR (RRE <
+15 deg and RTE < 30 cm), median RRE / RTE, PIR (eq. 29, GeGS's superpoint matches), and the matching
+seconds (median): the pipeline's ``matching`` stage (features + network + matching; for fpfh, FPFH +
+color descriptors + matching), Open3D's voxelization + FPFH.
 
     python benchmarks/learned_vs_fpfh.py [--weights CKPT] [--json out/learned_vs_fpfh.json] [--quick]
 """
@@ -35,17 +39,24 @@ from gegs.pipeline import Pipeline
 from gegs.registration.superpoints import build_superpoints
 
 
-def validation_pairs(root: Path, first: int = 400, last: int = 499, stride: int = 5, min_overlap: float = 0.1):
+def rgbd_pairs(folder: Path, label: str, frames: list[int] | None = None, stride: int = 1,
+               min_overlap: float = 0.1, max_overlap: float = 1.0):
     from gegs.data.rgbd import RGBDSequence, make_pair
 
-    seq = RGBDSequence.detect(root / "7scenes_redkitchen" / "seq_0_499")
-    ids = [f for f in seq.frames if first <= f <= last][::stride]
+    seq = RGBDSequence.detect(folder)
+    ids = [f for f in seq.frames if frames is None or f in frames][::stride]
     for a in range(len(ids)):
         for b in range(a + 1, len(ids)):
             p = make_pair(seq, ids[a], ids[b])
             o = min(p.meta["overlap_src"], p.meta["overlap_tgt"])
-            if o >= min_overlap:
-                yield ("7S val >=30%" if o >= 0.3 else "7S val 10-30%"), p
+            if min_overlap <= o <= max_overlap:
+                yield (label(o) if callable(label) else label), p
+
+
+def report_pairs(root: Path, stride: int = 3):
+    yield from rgbd_pairs(root / "7scenes_redkitchen" / "seq_0_499",
+                          lambda o: "7S report >=30%" if o >= 0.3 else "7S report 10-30%",
+                          frames=list(range(450, 500)), stride=stride)
 
 
 def synthetic_pairs(n: int):
@@ -56,12 +67,18 @@ def synthetic_pairs(n: int):
             yield f"synth {ov:.2f}", make_pair(overlap=ov, seed=9000 + k)
 
 
-def shared_other_pairs(root: Path):
+def unseen_pairs(root: Path, max_icl: int = 60):
     from gegs.data.pairs import load_pair
 
+    icl = list(rgbd_pairs(root / "icl_nuim_livingroom1" / "clean_micro", "unseen: ICL-NUIM", max_overlap=0.95))
+    if len(icl) > max_icl:  # evenly over the list (it runs by frame distance)
+        icl = [icl[int(k)] for k in np.linspace(0, len(icl) - 1, max_icl).round()]
+    yield from icl
     for f in sorted((root / "pairs").glob("*.npz")):
-        if not f.name.startswith("7scenes"):
-            yield "other scenes", load_pair(f)
+        if f.name.startswith("icl_"):
+            yield "unseen: ICL-NUIM", load_pair(f)
+        elif f.name.startswith("open3d_"):
+            yield "unseen: Open3D", load_pair(f)
 
 
 def run_one(pipe: Pipeline, pair, events: list) -> dict:
@@ -86,6 +103,18 @@ def run_one(pipe: Pipeline, pair, events: list) -> dict:
             "model_s": res.timings.get("matching", float("nan")), "total_s": wall, "n_point_matches": len(pts.src_xyz) if pts else 0}
 
 
+def run_o3d(pair) -> dict:
+    from gegs.baselines import fpfh_ransac
+
+    r = fpfh_ransac(pair.src, pair.tgt, with_correspondences=True)
+    T_gt = pair.T_gt
+    P, Q = r.correspondences
+    ir = metrics.inlier_ratio(P, Q, T_gt) if len(P) else 0.0
+    rre, rte = metrics.rre(r.T, T_gt), metrics.rte(r.T, T_gt)
+    return {"ir": ir, "pir": float("nan"), "rre": rre, "rte": rte, "ok": bool(rre < 15 and rte < 0.3),
+            "model_s": r.seconds_features, "total_s": r.seconds, "n_point_matches": len(P)}
+
+
 def summarize(rows: list[dict]) -> list[dict]:
     out = []
     for b in dict.fromkeys(r["bin"] for r in rows):
@@ -102,21 +131,44 @@ def summarize(rows: list[dict]) -> list[dict]:
 
 
 def table(summary: list[dict]) -> str:
-    lines = ["| bin | method | n | IR | FMR | RR | med RRE (deg) | med RTE (cm) | PIR | model s (median) |",
+    lines = ["| bin | method | n | IR | FMR | RR | med RRE (deg) | med RTE (cm) | PIR | matching s (median) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
+        pir = "-" if np.isnan(s["PIR"]) else f"{s['PIR']:.1%}"
         lines.append(f"| {s['bin']} | {s['method']} | {s['n']} | {s['IR']:.1%} | {s['FMR']:.1%} | {s['RR']:.1%} | "
-                     f"{s['med_RRE_deg']:.2f} | {s['med_RTE_cm']:.1f} | {s['PIR']:.1%} | {s['model_s']:.3f} |")
+                     f"{s['med_RRE_deg']:.2f} | {s['med_RTE_cm']:.1f} | {pir} | {s['model_s']:.3f} |")
     return "\n".join(lines)
+
+
+def time_ratios(rows: list[dict]) -> str:
+    """Per bin: the learned matcher's matching seconds over the training-free matcher's, pair by pair
+    (same pair, same run), as median [min, max], and on the bin's largest pair."""
+    out = []
+    for b in dict.fromkeys(r["bin"] for r in rows):
+        by = {}
+        for r in rows:
+            if r["bin"] == b:
+                by.setdefault(r["pair"], {})[r["method"]] = r
+        rs = [(v["learned"]["model_s"] / max(v["fpfh"]["model_s"], 1e-9), v["learned"]["n_points"], k)
+              for k, v in by.items() if "learned" in v and "fpfh" in v]
+        if not rs:
+            continue
+        q = np.array([x[0] for x in rs])
+        big = max(rs, key=lambda x: x[1])
+        out.append(f"{b}: learned / training-free matching time median {np.median(q):.2f}x "
+                   f"[{q.min():.2f}, {q.max():.2f}] over {len(q)} pairs; largest pair ({big[2]}, {big[1]} points) "
+                   f"{big[0]:.2f}x")
+    return "\n".join(out)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", default="", help="checkpoint for the learned matcher ('' = the shipped one)")
     ap.add_argument("--json", default="out/learned_vs_fpfh.json")
-    ap.add_argument("--quick", action="store_true", help="every 4th validation pair, 3 synthetic seeds per overlap")
+    ap.add_argument("--quick", action="store_true", help="every 4th pair of each group, 3 synthetic seeds per overlap")
     ap.add_argument("--synthetic", type=int, default=10, help="synthetic seeds per overlap")
-    ap.add_argument("--only", default="", help="comma list of groups: val,synth,other")
+    ap.add_argument("--stride", type=int, default=3, help="every n-th 7-Scenes report frame (450-499)")
+    ap.add_argument("--only", default="", help="comma list of groups: report,unseen,synth")
     args = ap.parse_args()
     root = shared_data_dir()
     if root is None:
@@ -127,28 +179,34 @@ def main() -> int:
     for name, matcher in (("fpfh", "fpfh"), ("learned", "learned")):
         cfg = RegistrationConfig()
         cfg.matcher = matcher
+        cfg.matcher_fallback = False  # a row says what that matcher itself did
         cfg.fine.enabled = False
         cfg.model.weights = args.weights
         methods[name] = Pipeline(cfg, observers=[events.append])
-    groups = set(args.only.split(",")) if args.only else {"val", "synth", "other"}
+    groups = set(args.only.split(",")) if args.only else {"report", "unseen", "synth"}
     sources = []
-    if "val" in groups:
-        v = list(validation_pairs(root))
+    if "report" in groups:
+        v = list(report_pairs(root, args.stride))
+        sources += v[::4] if args.quick else v
+    if "unseen" in groups:
+        v = list(unseen_pairs(root))
         sources += v[::4] if args.quick else v
     if "synth" in groups:
         sources += list(synthetic_pairs(3 if args.quick else args.synthetic))
-    if "other" in groups:
-        sources += list(shared_other_pairs(root))
     rows = []
     t0 = time.perf_counter()
     for k, (b, pair) in enumerate(sources):
+        n_points = len(pair.src.xyz) + len(pair.tgt.xyz)
         for m, pipe in methods.items():
             r = run_one(pipe, pair, events)
-            rows.append({"bin": b, "pair": pair.name, "method": m, **r})
+            rows.append({"bin": b, "pair": pair.name, "method": m, "n_points": n_points, **r})
+        rows.append({"bin": b, "pair": pair.name, "method": "o3d", "n_points": n_points, **run_o3d(pair)})
         if k % 10 == 0:
             print(f"{k + 1}/{len(sources)} pairs, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     summary = summarize(rows)
     print(table(summary))
+    print()
+    print(time_ratios(rows))
     print(f"\n{len(sources)} pairs, {time.perf_counter() - t0:.0f} s wall", file=sys.stderr)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"rows": rows, "summary": summary}, indent=1))

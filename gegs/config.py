@@ -196,9 +196,11 @@ class ModelConfig:
     point_voxel: float = _f(0.06, range=(0.02, 0.5), doc="point level of the lite backbone (m): FPFH and point matching")
     kpconv_voxel: float = _f(0.025, range=(0.01, 0.5), doc="first KPConv level voxel (m): levels v, 2v, 4v, then the superpoints; points decode to 2v (GeoTransformer 3DMatch: 2.5 cm)")
     patch_size: int = _f(32, range=(4, 256), doc="points per superpoint patch in point matching")
-    dim: int = _f(128, range=(16, 512), doc="superpoint feature width d_t")
-    point_dim: int = _f(64, range=(8, 256), doc="point feature width")
-    color_dim: int = _f(32, range=(4, 128), doc="color encoder output width (eq. 2)")
+    dim: int = _f(64, range=(16, 512), doc="superpoint feature width d_t (64 since issue #20: 4x cheaper than 128 "
+                                            "on CPU, and the descriptor prior carries what the handcrafted "
+                                            "features know)")
+    point_dim: int = _f(32, range=(8, 256), doc="point feature width")
+    color_dim: int = _f(16, range=(4, 128), doc="color encoder output width (eq. 2)")
     heads: int = _f(4, range=(1, 16), doc="attention heads")
     blocks: tuple = _f(("self", "cross", "self", "cross"), max_len=12,
                        doc="attention layer order (eq. 20-21 + cross); GeoTransformer uses 3 x (self, cross), the "
@@ -209,9 +211,32 @@ class ModelConfig:
     sigma_a: float = _f(15.0, range=(1.0, 90.0), doc="eq. 24 angle sensitivity (deg)")
     angle_k: int = _f(3, range=(1, 16), doc="eq. 24 neighbours k")
     lambda_g: float = _f(0.5, range=(0.01, 1.0), doc="eq. 21 weight of the geometric bias")
-    geo_bias: str = _f("log1p_relu", choices=("log1p_relu", "linear"),
-                       doc="eq. 21 reading: lambda_g*log(1+relu(E W)) per head (default; the printed log(1+E) "
-                           "is undefined for E <= -1) or GeoTransformer's plain linear bias lambda_g*E W")
+    geo_bias: str = _f("query", choices=("query", "log1p_relu", "linear"),
+                       doc="eq. 21's E_geo term: 'query' (default): GeoTransformer's query-dependent "
+                           "lambda_g * q_i . (E_ij W) / sqrt(d_h), so each query weighs the geometry its own way; "
+                           "'log1p_relu': lambda_g*log(1+relu(E W)) per head, one scalar per pair and head (the "
+                           "printed log(1+E) is undefined for E <= -1); 'linear': lambda_g*E W")
+    embedding_table: int = _f(8192, range=(0, 65536),
+                              doc="eq. 19/22-24 PE(x) W looked up in a table of this many samples of x (the "
+                                  "nearest; the N x N sin/cos were ~80% of the network's time: "
+                                  "embedding.tabulated); 0 = exact sinusoids")
+    hue_encoding: str = _f("circular", choices=("circular", "scalar"),
+                           doc="HSV color vector: (s cos 2 pi h, s sin 2 pi h, s, v) (hue is an angle) or the "
+                               "scalar (h, s, v) that wraps at red (weights before issue #20)")
+    point_geometry: str = _f("ppf", choices=("ppf", "radial"),
+                             doc="local geometry of a point in its patch: point-pair features against the "
+                                 "superpoint's eq. 4 Gaussian (distance, the three normal/offset angles, sign-"
+                                 "invariant) or the distance alone (before issue #20)")
+    point_inputs: str = _f("fpfh_hist", choices=("fpfh_hist", "fpfh"),
+                           doc="point descriptor entering the backbone: FPFH + neighbourhood HSV histograms "
+                               "(the training-free matcher's) or FPFH alone")
+    patch_attention: int = _f(1, range=(0, 4),
+                              doc="point-level attention layers before Sinkhorn: each one attends inside the "
+                                  "patch, then across the matched patch pair")
+    descriptor_prior: bool = _f(True, doc="add a learned multiple of the training-free descriptors' cosine to the "
+                                          "Sinkhorn scores and append the patch-mean descriptor (learned weight) "
+                                          "to the superpoint features: the network starts from what FPFH + color "
+                                          "already knows and learns the rest")
     gs_embedding: str = _f("product", choices=("product", "sum"),
                            doc="eq. 19 reading: PE(dSigma*dmu/sigma_gs) (printed '(dS + dS) dmu', the doubled term "
                                "read as one) or PE((dSigma + dmu)/sigma_gs)")
@@ -247,11 +272,18 @@ class TrainConfig:
     train_first: int = _f(0, range=(0, 1_000_000), doc="first frame used for training pairs")
     train_last: int = _f(399, range=(0, 1_000_000), doc="last frame used for training pairs (inclusive)")
     val_first: int = _f(400, range=(0, 1_000_000), doc="first frame of the validation pairs (never trained on)")
-    val_last: int = _f(499, range=(0, 1_000_000), doc="last frame of the validation pairs (inclusive)")
+    val_last: int = _f(449, range=(0, 1_000_000),
+                       doc="last frame of the validation pairs (inclusive); 450-499 are the report split, which "
+                           "chooses nothing")
+    val_synthetic: int = _f(16, range=(0, 1000), doc="synthetic checkpoint-selection pairs (seeds 5000-...) in validation")
+    real_variants: int = _f(3, range=(1, 16), doc="scans per real frame: as captured + re-captures (fresh depth "
+                                                  "noise, random pose and grid offset, features recomputed)")
+    synthetic_sensor: bool = _f(True, doc="per-seed camera, Kinect-like sensor and room, ambiguous pairs dropped "
+                                          "(gegs.data.synthetic.training); False = the fixed evaluation generator")
     val_stride: int = _f(5, range=(1, 100), doc="every n-th validation frame")
     val_pairs: int = _f(40, range=(1, 10_000), doc="validation pairs used during training (evenly spaced)")
     data: str = _f("", doc="a 3DMatch/Color3DMatch folder (cloud_bin_*.npy|ply + gt.log per scene) to train on instead")
-    synthetic_pairs: int = _f(60, range=(0, 100_000), doc="synthetic training pairs (seeds below 9000)")
+    synthetic_pairs: int = _f(300, range=(0, 5000), doc="synthetic training seeds (0..n-1, below 5000); ambiguous ones are dropped")
     synthetic_share: float = _f(0.3, range=(0.0, 1.0), doc="fraction of iterations drawn from synthetic pairs")
     real_share_only: bool = _f(False, doc="train on real frames only (the LoRA adaptation stage)")
     min_overlap: float = _f(0.1, range=(0.0, 1.0), doc="training pairs' overlap range (3DMatch convention, smaller side)")

@@ -42,7 +42,8 @@ def test_output_shapes(sides):
     net = _net()
     out = net(s, t, record_top_k=4)
     Ks, Kt = len(s.sp_xyz), len(t.sp_xyz)
-    assert out.sp_src.shape == (Ks, 32) and out.sp_tgt.shape == (Kt, 32)
+    sp_dim = 32 + 51  # the learned head, then the patch-mean descriptor prior (descriptor_prior)
+    assert out.sp_src.shape == (Ks, sp_dim) and out.sp_tgt.shape == (Kt, sp_dim)
     assert out.pt_src.shape == (len(s.points), 16) and out.pt_tgt.shape == (len(t.points), 16)
     assert torch.allclose(out.sp_src.norm(dim=1), torch.ones(Ks), atol=1e-5)
     # one map per layer and query side, top-4 keys each
@@ -136,7 +137,7 @@ def test_every_ablation_switch_runs_and_trains(sides, switch):
     assert (ov > 0.1).any()
     loss = circle_loss(out.sp_src, out.sp_tgt, ov)
     idx = (ov > 0.1).nonzero()[:16]
-    la = net.point_matcher(out.pt_src, out.pt_tgt, s.patches[idx[:, 0]], t.patches[idx[:, 1]])
+    la = net.match_patches(out, s.patches[idx[:, 0]], t.patches[idx[:, 1]])
     lab = point_labels(s.points, t.points, s.patches[idx[:, 0]], t.patches[idx[:, 1]],
                        torch.as_tensor(p.T_gt, dtype=torch.float32), 0.06)
     loss = loss + point_loss(la, lab)

@@ -17,7 +17,7 @@ def _cfg(tmp_path, shared_data, out: str, **kw) -> TrainConfig:
     d = {"out": str(tmp_path / out), "cache": str(tmp_path / "cache"),
          "seven_scenes": str(shared_data / "7scenes_redkitchen" / "seq_0_499"),
          "train_first": 0, "train_last": 6, "val_first": 400, "val_last": 410, "val_stride": 10, "val_pairs": 1,
-         "synthetic_pairs": 0, "threads": 1, "val_minutes": 1000, "checkpoint_minutes": 1000, "min_overlap": 0.1,
+         "synthetic_pairs": 0, "val_synthetic": 0, "real_variants": 1, "threads": 1, "val_minutes": 1000, "checkpoint_minutes": 1000, "min_overlap": 0.1,
          "max_overlap": 1.0,
          "model": {"dim": 32, "point_dim": 16, "color_dim": 8, "embed_dim": 8, "heads": 2, "blocks": ["self", "cross"]},
          **kw}

@@ -5,8 +5,16 @@ the same embedding, and no features at all). Reading: queries, keys and values a
 superpoint *features* (the text calls them "the corresponding feature set F"); the 3DGS embedding
 enters through eq. 21's bias. Eq. 21: ``softmax(Q K^T / sqrt(d_t) + lambda_g log(1 + E_geo)) V``;
 ``E_geo`` is a learned projection that can be negative, where ``log(1 + .)`` is undefined, so the
-default reads it as ``lambda_g * log(1 + relu(E_GSE W_h))`` with one channel per head
-(``geo_bias='log1p_relu'``); ``'linear'`` uses ``lambda_g * E_GSE W_h`` (GeoTransformer-like scalar bias).
+reads it one of three ways (``ModelConfig.geo_bias``):
+
+- ``'query'`` (default since issue #20): GeoTransformer's geometric attention, where the bias depends
+  on the query, ``lambda_g * q_i^h . (E_ij W_h) / sqrt(d_h)``: each query weighs the structure around
+  it its own way (a scalar per pair cannot say "my neighbour above me matters, the one beside me
+  does not"). Computed as ``E_ij . (W_h^T q_i^h)``: the query is projected into the e-dim embedding
+  space (e = 16), so the cost is K^2 e per head, the same as the scalar forms, not K^2 d.
+- ``'log1p_relu'``: ``lambda_g * log(1 + relu(E_GSE W_h))``, one scalar per pair and head, the
+  printed form made defined (the weights before issue #20);
+- ``'linear'``: ``lambda_g * E_GSE W_h``.
 
 Cross-attention has no bias: the two clouds have no shared frame. All q/k/v/out projections are
 :class:`~gegs.model.lora.LoRALinear`, so LoRA adapts them.
@@ -47,8 +55,9 @@ class MultiHeadAttention(nn.Module):
         lin = lambda: LoRALinear(dim, dim, rank=lora_rank, alpha=lora_alpha)  # noqa: E731
         self.q, self.k, self.v, self.o = lin(), lin(), lin(), lin()
 
-    def forward(self, x: torch.Tensor, y: torch.Tensor, bias: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, y: torch.Tensor, bias: torch.Tensor | None = None,
+                query_bias=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``query_bias``: a callable (H, Kq, dh) queries -> (H, Kq, Kk) bias (eq. 21's 'query' form)."""
         H, dh = self.heads, self.dh
         q = self.q(x).view(-1, H, dh).transpose(0, 1)  # (H, Kq, dh)
         k = self.k(y).view(-1, H, dh).transpose(0, 1)
@@ -56,6 +65,8 @@ class MultiHeadAttention(nn.Module):
         logits = q @ k.transpose(1, 2) / dh**0.5
         if bias is not None:
             logits = logits + bias
+        if query_bias is not None:
+            logits = logits + query_bias(q)
         a = logits.softmax(-1)
         out = (a @ v).transpose(0, 1).reshape(-1, H * dh)
         return self.o(out), a
@@ -71,11 +82,15 @@ class AttentionLayer(nn.Module):
         self.norm1 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
         self.norm2 = nn.LayerNorm(dim)
-        self.bias_proj = LoRALinear(embed_dim, heads, rank=lora_rank, alpha=lora_alpha) if embed_dim else None
         self.lambda_g, self.geo_bias = lambda_g, geo_bias
+        self.bias_proj = self.query_proj = None
+        if embed_dim and geo_bias == "query":  # W_h: (H, d_h, e)
+            self.query_proj = nn.Parameter(torch.randn(heads, dim // heads, embed_dim) * (dim // heads) ** -0.5)
+        elif embed_dim:
+            self.bias_proj = LoRALinear(embed_dim, heads, rank=lora_rank, alpha=lora_alpha)
 
     def bias(self, emb: torch.Tensor | None) -> torch.Tensor | None:
-        """(K, K, e) -> (H, K, K), eq. 21's lambda_g * log(1 + E_geo) term."""
+        """(K, K, e) -> (H, K, K), eq. 21's scalar lambda_g * log(1 + E_geo) term (not 'query')."""
         if emb is None or self.bias_proj is None:
             return None
         b = self.bias_proj(emb).permute(2, 0, 1)
@@ -83,9 +98,22 @@ class AttentionLayer(nn.Module):
             b = torch.log1p(F.relu(b))
         return self.lambda_g * b
 
+    def query_bias(self, emb: torch.Tensor | None):
+        """Eq. 21, 'query' reading: q (H, K, dh) -> lambda_g * E_ij . (W_h^T q_i) / sqrt(dh) (H, K, K)."""
+        if emb is None or self.query_proj is None:
+            return None
+        W, lam = self.query_proj, self.lambda_g
+
+        def f(q: torch.Tensor) -> torch.Tensor:
+            qe = torch.einsum("hkd,hde->khe", q, W)  # (K, H, e)
+            b = torch.bmm(emb, qe.transpose(1, 2))  # (K, K, e) x (K, e, H) -> (K, K, H)
+            return lam * b.permute(2, 0, 1) / q.shape[-1] ** 0.5
+
+        return f
+
     def forward(self, x: torch.Tensor, y: torch.Tensor, emb: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        h, a = self.attn(x, y, self.bias(emb))
+        h, a = self.attn(x, y, self.bias(emb), self.query_bias(emb))
         x = self.norm1(x + h)
         return self.norm2(x + self.ffn(x)), a
 

@@ -35,33 +35,77 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
 
 
+def superpoint_normals(cov: torch.Tensor) -> torch.Tensor:
+    """The eq. 4 Gaussians' normals: the eigenvector of the smallest eigenvalue, scaled by how well it
+    is defined, ``1 - lambda_1 / lambda_2`` (a flat Gaussian: ~1; a line or a ball, where that
+    eigenvector is any direction of a plane or of space and a rigid motion's round-off would pick
+    another: ~0). (K, 3, 3) -> (K, 3), sign arbitrary (read only through |cos|)."""
+    ev, vec = torch.linalg.eigh(cov)
+    c = 1.0 - ev[..., 0].clamp(min=0) / ev[..., 1].clamp(min=1e-12)
+    return vec[..., 0] * c.clamp(0.0, 1.0)[..., None]
+
+
+def point_pair_features(p: torch.Tensor, n_p: torch.Tensor, mu: torch.Tensor, n_mu: torch.Tensor,
+                        voxel: float) -> torch.Tensor:
+    """Point-pair features (Drost et al.; the geometric part of PPF-FoldNet's input) of points against
+    their superpoint's Gaussian: ``(|d| / voxel, |n_p . u|, |n_mu . u|, |n_p . n_mu|)`` with ``d = p -
+    mu``, ``u = d / |d|`` (``n_mu`` may be shorter than unit: :func:`superpoint_normals`). Invariant to
+    any rigid motion of the cloud and to the normals' signs (which a single scan cannot fix). Shapes:
+    (..., 3) each -> (..., 4)."""
+    d = p - mu
+    r = d.norm(dim=-1, keepdim=True)
+    u = d / r.clamp(min=1e-9)
+    dot = lambda a, b: (a * b).sum(-1, keepdim=True).abs()  # noqa: E731
+    return torch.cat([r / voxel, dot(n_p, u), dot(n_mu, u), dot(n_p, n_mu)], -1)
+
+
 class LiteBackbone(nn.Module):
-    """FPFH (33) -> F_g (point_dim); color -> F'_C (color_dim, eq. 2); fused by eq. 3 (l < L); a
-    PointNet over each superpoint's patch (features + distance to the superpoint, both invariant)
-    max-pooled to F_g^L (dim); eq. 3 at l = L concatenates the superpoint's color vector."""
+    """Point descriptors -> F_g (point_dim); color -> F'_C (color_dim, eq. 2); fused by eq. 3 (l < L); a
+    PointNet over each superpoint's patch (features + the point's local geometry in the patch, both
+    invariant) max-pooled to F_g^L (dim); eq. 3 at l = L concatenates the superpoint's color vector.
+
+    Point descriptors (``point_inputs``): FPFH (33) and the neighbourhood HSV histograms (18) that the
+    training-free matcher uses, or FPFH alone. Local geometry (``point_geometry``): the point-pair
+    features against the superpoint's Gaussian (:func:`point_pair_features`, 4) or the distance alone.
+    ``forward`` also returns each point's own local geometry (N, g) for the point head."""
 
     def __init__(self, point_dim: int = 64, color_dim: int = 32, dim: int = 128, *, use_color: bool = True,
-                 use_color_encoder: bool = True, last_color: str = "raw") -> None:
+                 use_color_encoder: bool = True, last_color: str = "raw", color_in: int = 3,
+                 point_inputs: str = "fpfh", point_geometry: str = "radial") -> None:
         super().__init__()
-        self.geo = mlp(33, point_dim, point_dim)
+        self.point_inputs, self.point_geometry = point_inputs, point_geometry
+        self.geo = mlp(33 + (18 if point_inputs == "fpfh_hist" else 0), point_dim, point_dim)
         self.use_color, self.last_color = use_color, last_color
-        self.color = ColorEncoder(color_dim) if use_color_encoder else None
+        self.color = ColorEncoder(color_dim, in_dim=color_in) if use_color_encoder else None
         self.fuse = ColorFusion()
-        cdim = color_dim if use_color_encoder else 3
+        cdim = color_dim if use_color_encoder else color_in
         self.point_out = point_dim + cdim
-        self.patch = mlp(self.point_out + 1, dim, dim)
-        self.sp_out = dim + (color_dim if (last_color == "encoded" and use_color_encoder) else 3)
+        self.geometry_dim = 4 if point_geometry == "ppf" else 1
+        self.patch = mlp(self.point_out + self.geometry_dim, dim, dim)
+        self.sp_out = dim + (color_dim if (last_color == "encoded" and use_color_encoder) else color_in)
 
     def encode_color(self, c: torch.Tensor) -> torch.Tensor:
         return self.color(c) if self.color is not None else c
 
-    def forward(self, s: SideInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    def local_geometry(self, s: SideInputs, idx: torch.Tensor, sp: torch.Tensor) -> torch.Tensor:
+        """Geometry of points ``idx`` (any shape) relative to superpoints ``sp`` (same shape)."""
+        if self.point_geometry == "ppf":
+            n_mu = superpoint_normals(s.sp_cov)
+            return point_pair_features(s.points[idx], s.normals[idx], s.sp_xyz[sp], n_mu[sp], s.voxel)
+        return (s.points[idx] - s.sp_xyz[sp]).norm(dim=-1, keepdim=True) / s.voxel
+
+    def forward(self, s: SideInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         color = s.color if self.use_color else torch.full_like(s.color, 0.5)
         sp_color = s.sp_color if self.use_color else torch.full_like(s.sp_color, 0.5)
-        f = self.fuse(self.geo(s.fpfh), self.encode_color(color))  # eq. 3, l < L
+        desc = s.fpfh if self.point_inputs == "fpfh" else torch.cat([s.fpfh, s.chist if self.use_color
+                                                                     else torch.zeros_like(s.chist)], -1)
+        f = self.fuse(self.geo(desc), self.encode_color(color))  # eq. 3, l < L
         idx = s.patches.clamp(min=0)
-        rel = (s.points[idx] - s.sp_xyz[:, None]).norm(dim=-1, keepdim=True) / s.voxel  # (K, P, 1)
+        K, P = idx.shape
+        with torch.no_grad():
+            rel = self.local_geometry(s, idx, torch.arange(K, device=idx.device)[:, None].expand(K, P))
+            own = self.local_geometry(s, torch.arange(len(s.points), device=idx.device), s.assign)
         h = self.patch(torch.cat([f[idx], rel], -1))  # (K, P, dim)
         sp = masked_max(h, s.mask)
         last = self.encode_color(sp_color) if self.last_color == "encoded" and self.color is not None else sp_color
-        return f, torch.cat([sp, last], -1)  # eq. 3, l = L: plain concatenation
+        return f, torch.cat([sp, last], -1), own  # eq. 3, l = L: plain concatenation

@@ -5,8 +5,8 @@
     -> 3DGS embeddings (eq. 19, 22-24) + self/cross attention (eq. 20-21, LoRA on the projections)
     -> unit superpoint features (superpoint matching) and point features (Sinkhorn point matching)
 
-``forward`` needs no ground truth. :func:`build_model` is the one place a ``ModelConfig`` is
-unpacked into plain arguments.
+``forward`` needs no ground truth. ``GeGSPCR(mcfg)`` is the one place a ``ModelConfig`` is unpacked
+(its defaults are the network's defaults: there are no others); :func:`build_model` is its alias.
 """
 
 from __future__ import annotations
@@ -32,14 +32,17 @@ from gegs.model.matching import (
 
 @dataclass
 class NetworkOutput:
-    """sp_src (Ks, d), sp_tgt (Kt, d): unit superpoint features; pt_src (Ns, p), pt_tgt (Nt, p): point
-    features; attention: top-k maps per layer (only when requested)."""
+    """sp_src (Ks, d'), sp_tgt (Kt, d'): unit superpoint features; pt_src (Ns, p), pt_tgt (Nt, p): point
+    features; desc_src (Ns, 51), desc_tgt: the training-free descriptors the point matcher's prior reads
+    (None without ``descriptor_prior``); attention: top-k maps per layer (only when requested)."""
 
     sp_src: torch.Tensor
     sp_tgt: torch.Tensor
     pt_src: torch.Tensor
     pt_tgt: torch.Tensor
     attention: list[AttentionMap] = field(default_factory=list)
+    desc_src: torch.Tensor | None = None
+    desc_tgt: torch.Tensor | None = None
 
 
 @dataclass
@@ -58,62 +61,88 @@ class MatchOutput:
 
 
 class GeGSPCR(nn.Module):
-    def __init__(self, *, backbone: str = "lite", dim: int = 128, point_dim: int = 64, color_dim: int = 32,
-                 heads: int = 4, blocks: tuple[str, ...] = ("self", "cross") * 3, embed_dim: int = 32,
-                 sigma_d: float = 0.2, sigma_gs: float = 0.05, sigma_a: float = 15.0, angle_k: int = 3,
-                 lambda_g: float = 0.5, geo_bias: str = "log1p_relu", gs_embedding: str = "product",
-                 gs_topk: int = 3, gs_encoder: str = "invariant", last_color: str = "raw", lora_rank: int = 0,
-                 lora_alpha: float = 8.0, sinkhorn_iterations: int = 20, use_color: bool = True,
-                 use_color_encoder: bool = True, use_3dgs: bool = True, use_geo_3dgs: bool = True,
-                 kpconv_voxel: float = 0.025) -> None:
+    def __init__(self, mcfg) -> None:  # mcfg: gegs.config.ModelConfig
         super().__init__()
-        self.backbone_kind = backbone
-        if backbone == "kpconv":
+        from gegs.model.inputs import color_channels
+
+        m = mcfg
+        self.backbone_kind = m.backbone
+        if m.backbone == "kpconv":
             from gegs.model.kpconv import KPConvFPN
 
-            self.backbone = KPConvFPN(in_dim=1, point_dim=point_dim, superpoint_dim=dim, voxel=kpconv_voxel)
-            pt_in, sp_in = point_dim, dim + 3
+            self.backbone = KPConvFPN(in_dim=1, point_dim=m.point_dim, superpoint_dim=m.dim, voxel=m.kpconv_voxel)
+            pt_in, sp_in = m.point_dim, m.dim + color_channels(m.color_space, m.hue_encoding)
+            self.own_geometry = 0
         else:
-            self.backbone = LiteBackbone(point_dim, color_dim, dim, use_color=use_color,
-                                         use_color_encoder=use_color_encoder, last_color=last_color)
+            self.backbone = LiteBackbone(m.point_dim, m.color_dim, m.dim, use_color=m.use_color,
+                                         use_color_encoder=m.use_color_encoder, last_color=m.last_color,
+                                         color_in=color_channels(m.color_space, m.hue_encoding),
+                                         point_inputs=m.point_inputs, point_geometry=m.point_geometry)
             pt_in, sp_in = self.backbone.point_out, self.backbone.sp_out
-        self.use_color = use_color
-        self.gs_encoder = GaussianEncoder(sp_in, dim, gs_topk, gs_encoder, enabled=use_3dgs)
-        self.embedding = GSEmbedding(embed_dim, sigma_d=sigma_d, sigma_gs=sigma_gs, sigma_a=sigma_a,
-                                     angle_k=angle_k, gs_embedding=gs_embedding, use_3dgs=use_3dgs,
-                                     use_color=use_color, lora_rank=lora_rank,
-                                     lora_alpha=lora_alpha) if use_geo_3dgs else None
-        self.transformer = GSTransformer(dim, heads, blocks, embed_dim, use_geo=use_geo_3dgs, lambda_g=lambda_g,
-                                         geo_bias=geo_bias, lora_rank=lora_rank, lora_alpha=lora_alpha)
-        self.sp_head = nn.Linear(dim, dim)
-        self.pt_head = nn.Sequential(mlp(pt_in + dim, point_dim), nn.Linear(point_dim, point_dim))
-        self.point_matcher = PointMatcher(sinkhorn_iterations)
+            self.own_geometry = self.backbone.geometry_dim if m.point_geometry == "ppf" else 0
+        self.use_color = m.use_color
+        self.gs_encoder = GaussianEncoder(sp_in, m.dim, m.gs_topk, m.gs_encoder, enabled=m.use_3dgs)
+        self.embedding = GSEmbedding(m.embed_dim, sigma_d=m.sigma_d, sigma_gs=m.sigma_gs, sigma_a=m.sigma_a,
+                                     angle_k=m.angle_k, gs_embedding=m.gs_embedding, use_3dgs=m.use_3dgs,
+                                     use_color=m.use_color, lora_rank=m.lora_rank, lora_alpha=m.lora_alpha,
+                                     table=m.embedding_table) if m.use_geo_3dgs else None
+        self.transformer = GSTransformer(m.dim, m.heads, tuple(m.blocks), m.embed_dim, use_geo=m.use_geo_3dgs,
+                                         lambda_g=m.lambda_g, geo_bias=m.geo_bias, lora_rank=m.lora_rank,
+                                         lora_alpha=m.lora_alpha)
+        self.sp_head = nn.Linear(m.dim, m.dim)
+        # the superpoint prior's weight (softplus, starts at 1: the patch-mean descriptor counts as much as
+        # the learned feature); see PointMatcher for the point level's
+        self.sp_prior_w = nn.Parameter(torch.tensor(0.5413)) if m.descriptor_prior else None
+        self.pt_head = nn.Sequential(mlp(pt_in + m.dim + self.own_geometry, m.point_dim),
+                                     nn.Linear(m.point_dim, m.point_dim))
+        self.point_matcher = PointMatcher(m.sinkhorn_iterations, m.point_dim, m.patch_attention,
+                                          m.descriptor_prior)
 
     # ------------------------------------------------------------------------------------------
-    def _encode(self, s: SideInputs) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> point-level features (N, pt_in) and superpoint features (K, dim) before attention."""
+    def _encode(self, s: SideInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """-> point-level features (N, pt_in), superpoint features (K, dim) before attention, and each
+        point's geometry in its patch (N, g) (None when the point head does not read it)."""
+        own = None
         if self.backbone_kind == "kpconv":
             ones = torch.ones(s.pyramid.points[0].shape[0], 1, device=s.sp_xyz.device)
             pt, sp = self.backbone(s.pyramid, ones)
             color = s.sp_color if self.use_color else torch.full_like(s.sp_color, 0.5)
             sp = torch.cat([sp, color], -1)
         else:
-            pt, sp = self.backbone(s)
-        return pt, self.gs_encoder(sp, s)
+            pt, sp, own = self.backbone(s)
+        return pt, self.gs_encoder(sp, s), (own if self.own_geometry else None)
+
+    def _superpoint_features(self, f: torch.Tensor, s: SideInputs) -> torch.Tensor:
+        """Unit superpoint features: the learned head, with ``descriptor_prior`` concatenated with the
+        patch-mean training-free descriptor (the training-free matcher's superpoint descriptor) times a
+        learned weight, so their cosine is a learned blend of the two."""
+        x = F.normalize(self.sp_head(f), dim=-1)
+        if self.sp_prior_w is None:
+            return x
+        m = s.mask[..., None].to(s.desc.dtype)
+        d = F.normalize((s.desc[s.patches.clamp(min=0)] * m).sum(1), dim=-1)
+        return F.normalize(torch.cat([x, F.softplus(self.sp_prior_w) * d], -1), dim=-1)
 
     def forward(self, src: SideInputs, tgt: SideInputs, record_top_k: int = 0) -> NetworkOutput:
-        pts, fs = self._encode(src)
-        ptt, ft = self._encode(tgt)
+        pts, fs, gs = self._encode(src)
+        ptt, ft, gt = self._encode(tgt)
         es = et = None
         if self.embedding is not None:
             hue = lambda s: s.sp_hue if self.use_color else torch.zeros_like(s.sp_hue)  # noqa: E731
             es = self.embedding(src.sp_xyz, src.sp_cov, hue(src), src.voxel)
             et = self.embedding(tgt.sp_xyz, tgt.sp_cov, hue(tgt), tgt.voxel)
         fs, ft, maps = self.transformer(fs, ft, es, et, record_top_k)
-        sp_s, sp_t = F.normalize(self.sp_head(fs), dim=-1), F.normalize(self.sp_head(ft), dim=-1)
-        pt_s = self.pt_head(torch.cat([pts, fs[src.assign]], -1))  # coarse-to-fine: each point gets its patch's context
-        pt_t = self.pt_head(torch.cat([ptt, ft[tgt.assign]], -1))
-        return NetworkOutput(sp_s, sp_t, pt_s, pt_t, maps)
+        sp_s, sp_t = self._superpoint_features(fs, src), self._superpoint_features(ft, tgt)
+        # coarse-to-fine: each point gets its patch's context (and, with 'ppf', where it sits in the patch)
+        pt_s = self.pt_head(torch.cat([pts, fs[src.assign]] + ([gs] if gs is not None else []), -1))
+        pt_t = self.pt_head(torch.cat([ptt, ft[tgt.assign]] + ([gt] if gt is not None else []), -1))
+        prior = self.point_matcher.prior_w is not None
+        return NetworkOutput(sp_s, sp_t, pt_s, pt_t, maps, src.desc if prior else None, tgt.desc if prior else None)
+
+    def match_patches(self, out: NetworkOutput, ps: torch.Tensor, pt: torch.Tensor) -> torch.Tensor:
+        """Sinkhorn log assignment (S, P + 1, Q + 1) of the patch pairs ``ps`` (S, P), ``pt`` (S, Q)
+        (point indices, -1 padded): the one call training and inference share."""
+        return self.point_matcher(out.pt_src, out.pt_tgt, ps, pt, out.desc_src, out.desc_tgt)
 
     @torch.no_grad()
     def match(self, out: NetworkOutput, src: SideInputs, tgt: SideInputs, *, top_k: int = 3,
@@ -121,21 +150,12 @@ class GeGSPCR(nn.Module):
         vs, vt = src.mask.any(1), tgt.mask.any(1)
         S = superpoint_scores(out.sp_src, out.sp_tgt, vs.float(), vt.float())
         i, j, sc = top_superpoint_matches(S, top_k, max_matches)
-        la = self.point_matcher(out.pt_src, out.pt_tgt, src.patches[i], tgt.patches[j])
+        la = self.match_patches(out, src.patches[i], tgt.patches[j])
         g, a, b, prob = extract_point_matches(la, src.patches[i], tgt.patches[j], threshold)
         score = prob * sc[g] / sc.max().clamp(min=1e-12) if len(sc) else prob
         return MatchOutput(i, j, sc, S, g, a, b, score)
 
 
 def build_model(mcfg) -> GeGSPCR:
-    """A network from a :class:`gegs.config.ModelConfig` (the one place its fields are unpacked)."""
-    return GeGSPCR(
-        backbone=mcfg.backbone, dim=mcfg.dim, point_dim=mcfg.point_dim, color_dim=mcfg.color_dim,
-        heads=mcfg.heads, blocks=tuple(mcfg.blocks), embed_dim=mcfg.embed_dim, sigma_d=mcfg.sigma_d,
-        sigma_gs=mcfg.sigma_gs, sigma_a=mcfg.sigma_a, angle_k=mcfg.angle_k, lambda_g=mcfg.lambda_g,
-        geo_bias=mcfg.geo_bias, gs_embedding=mcfg.gs_embedding, gs_topk=mcfg.gs_topk, gs_encoder=mcfg.gs_encoder,
-        last_color=mcfg.last_color, lora_rank=mcfg.lora_rank, lora_alpha=mcfg.lora_alpha,
-        sinkhorn_iterations=mcfg.sinkhorn_iterations, use_color=mcfg.use_color,
-        use_color_encoder=mcfg.use_color_encoder, use_3dgs=mcfg.use_3dgs, use_geo_3dgs=mcfg.use_geo_3dgs,
-        kpconv_voxel=mcfg.kpconv_voxel,
-    )
+    """A network from a :class:`gegs.config.ModelConfig`."""
+    return GeGSPCR(mcfg)

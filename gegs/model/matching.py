@@ -13,6 +13,7 @@ a point match is a mutual argmax whose assignment probability exceeds a threshol
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 NEG = -1e4  # "minus infinity" that stays finite in float32 sums
@@ -69,19 +70,66 @@ def log_sinkhorn(scores: torch.Tensor, ms: torch.Tensor, mt: torch.Tensor, dustb
     return Z + u[:, :, None] + v[:, None, :] - norm[:, None, None]
 
 
+class PatchAttention(nn.Module):
+    """One point-level layer over matched patch pairs: each point attends to the points of its own
+    patch (its local context), then to the points of the matched patch (what it could match), each
+    with a residual and LayerNorm, then a feed-forward block. (S, P, d), (S, Q, d) with masks (S, P),
+    (S, Q) -> the same shapes. GeoTransformer matches points by their backbone features alone; this
+    layer lets a point's feature depend on what the candidate patch holds (SuperGlue's idea, at the
+    patch level, where it is cheap: S x P x Q)."""
+
+    def __init__(self, dim: int, heads: int = 2) -> None:
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.n1, self.n2, self.n3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
+
+    @staticmethod
+    def _pad(m: torch.Tensor) -> torch.Tensor:
+        """Key padding mask (True = ignore), never a row of only padding (softmax of nothing = NaN)."""
+        pad = ~m
+        pad[:, 0] &= m.any(1)
+        return pad
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor, ma: torch.Tensor, mb: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        pa, pb = self._pad(ma), self._pad(mb)
+        a = self.n1(a + self.self_attn(a, a, a, key_padding_mask=pa, need_weights=False)[0])
+        b = self.n1(b + self.self_attn(b, b, b, key_padding_mask=pb, need_weights=False)[0])
+        a2 = self.n2(a + self.cross_attn(a, b, b, key_padding_mask=pb, need_weights=False)[0])
+        b2 = self.n2(b + self.cross_attn(b, a, a, key_padding_mask=pa, need_weights=False)[0])
+        return self.n3(a2 + self.ffn(a2)), self.n3(b2 + self.ffn(b2))
+
+
 class PointMatcher(nn.Module):
     """Learnable-dustbin Sinkhorn over matched patches. Features (Ns, d), (Nt, d); patches (S, P) and
-    (S, Q) point indices (-1 padded) -> (S, P + 1, Q + 1) log assignment."""
+    (S, Q) point indices (-1 padded); optional unit descriptors (Ns, D), (Nt, D) -> (S, P + 1, Q + 1)
+    log assignment.
 
-    def __init__(self, iterations: int = 20) -> None:
+    ``layers`` :class:`PatchAttention` layers run first. With ``prior`` the scores are
+    ``<f_p, f_q> / sqrt(d) + w <D_p, D_q>``: a learned multiple w (softplus, starting at 5) of the
+    training-free matcher's descriptor cosine, so the network starts from the matches FPFH + color
+    already finds and its features learn what those miss (on scenes it never saw, the handcrafted
+    term is what carries over)."""
+
+    def __init__(self, iterations: int = 20, dim: int = 64, layers: int = 0, prior: bool = False) -> None:
         super().__init__()
         self.dustbin = nn.Parameter(torch.tensor(1.0))
         self.iterations = iterations
+        self.layers = nn.ModuleList(PatchAttention(dim) for _ in range(layers))
+        self.prior_w = nn.Parameter(torch.tensor(5.0)) if prior else None
 
-    def forward(self, fs: torch.Tensor, ft: torch.Tensor, ps: torch.Tensor, pt: torch.Tensor) -> torch.Tensor:
+    def forward(self, fs: torch.Tensor, ft: torch.Tensor, ps: torch.Tensor, pt: torch.Tensor,
+                ds: torch.Tensor | None = None, dt: torch.Tensor | None = None) -> torch.Tensor:
         ms, mt = ps >= 0, pt >= 0
         a, b = fs[ps.clamp(min=0)], ft[pt.clamp(min=0)]  # (S, P, d), (S, Q, d)
+        for layer in self.layers:
+            a, b = layer(a, b, ms, mt)
         scores = a @ b.transpose(1, 2) / a.shape[-1] ** 0.5
+        if self.prior_w is not None and ds is not None and dt is not None:
+            prior = ds[ps.clamp(min=0)] @ dt[pt.clamp(min=0)].transpose(1, 2)
+            scores = scores + F.softplus(self.prior_w) * prior
         return log_sinkhorn(scores, ms, mt, self.dustbin, self.iterations)
 
 

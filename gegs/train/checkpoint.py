@@ -29,9 +29,16 @@ def save(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
+# What a checkpoint written before a ModelConfig field existed was trained with: a field missing from
+# its stored config takes this value, not today's default (issue #20 changed the defaults).
+LEGACY = {"hue_encoding": "scalar", "point_geometry": "radial", "point_inputs": "fpfh", "patch_attention": 0,
+          "descriptor_prior": False, "embedding_table": 0}
+
+
 def model_config_from(d: dict) -> ModelConfig:
     known = {f.name for f in dataclasses.fields(ModelConfig)}
-    return _from_dict(ModelConfig, {k: v for k, v in d.items() if k in known}, ".model")
+    stored = {**{k: v for k, v in LEGACY.items() if k not in d}, **{k: v for k, v in d.items() if k in known}}
+    return _from_dict(ModelConfig, stored, ".model")
 
 
 def load(path: str | Path) -> dict[str, Any]:

@@ -82,7 +82,7 @@ def compute_loss(net: GeGSPCR, s: TrainSample, point_pairs: int, point_weight: f
     if len(idx):
         idx = idx[o[idx[:, 0], idx[:, 1]].argsort(descending=True)[:point_pairs]]
         ps, pt = s.src.patches[idx[:, 0]], s.tgt.patches[idx[:, 1]]
-        la = net.point_matcher(out.pt_src, out.pt_tgt, ps, pt)
+        la = net.match_patches(out, ps, pt)
         lab = point_labels(s.src.points, s.tgt.points, ps, pt, s.T, point_radius)
         n_lab = int(lab[:, :-1, :-1].sum())
         lp = point_loss(la, lab)
@@ -118,11 +118,11 @@ class PairSampler:
 
 def sample(ss: ScanSet, k: int, rng: np.random.Generator, cfg: TrainConfig, reg: RegistrationConfig,
            augment: bool = True) -> TrainSample:
-    a, b = ss.pairs[k]
-    return make_sample(ss.scans[a], ss.scans[b], ss.T[k], rng, sp_voxel=reg.superpoints.voxel, mcfg=cfg.model,
+    src, tgt, T, name = ss.view_pair(k, rng if augment else None)
+    return make_sample(src, tgt, T, rng, sp_voxel=reg.superpoints.voxel, mcfg=cfg.model,
                        rotation_deg=cfg.rotation_deg if augment else 0.0,
                        depth_noise=cfg.depth_noise if augment else 0.0, exposure=cfg.exposure if augment else 0.0,
-                       overlap=float(ss.overlap[k]), name=f"{ss.name}:{a}-{b}",
+                       overlap=float(ss.overlap[k]), name=name,
                        max_superpoints=cfg.max_superpoints if augment else 0)
 
 
@@ -177,12 +177,24 @@ def load_sources(cfg: TrainConfig, reg: RegistrationConfig) -> tuple[list[ScanSe
         real = [sources.threedmatch(cfg.data, reg, cache=cfg.cache)]
     else:
         real = [sources.rgbd_frames(seq, cfg.train_first, cfg.train_last, reg, max_gap=150, pair_stride=4,
-                                    cache=cfg.cache)]
+                                    cache=cfg.cache, variants=cfg.real_variants)]
     synth = sources.synthetic(cfg.synthetic_pairs, reg, min_overlap=cfg.min_overlap, max_overlap=cfg.max_overlap,
-                              cache=cfg.cache) if cfg.synthetic_pairs and not cfg.real_share_only else None
+                              cache=cfg.cache, sensor=cfg.synthetic_sensor) \
+        if cfg.synthetic_pairs and not cfg.real_share_only else None
     val = sources.rgbd_frames(seq, cfg.val_first, cfg.val_last, reg, stride=cfg.val_stride, max_gap=10**6,
                               cache=cfg.cache)
+    if cfg.val_synthetic:  # the checkpoint-selection seeds (5000-5999): rooms training never saw
+        vs = sources.synthetic(cfg.val_synthetic, reg, min_overlap=0.1, max_overlap=0.6, cache=cfg.cache,
+                               split="select")
+        val = sources.concat("validation", [_one_variant(val), vs])
     return real, synth, val
+
+
+def _one_variant(ss: ScanSet) -> ScanSet:
+    if ss.variants == 1:
+        return ss
+    V = ss.variants
+    return ScanSet(ss.name, ss.scans[::V], ss.pairs, ss.T, ss.overlap)
 
 
 class Logger:

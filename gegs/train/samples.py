@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from gegs.geometry.se3 import apply, invert, make_T, random_rotation
-from gegs.model.inputs import ScanFeatures, SideInputs, side_inputs
+from gegs.model.inputs import ScanFeatures, SideInputs, side_inputs, side_kwargs
 from gegs.model.losses import patch_overlaps
 
 OVERLAP_RADIUS = 0.0375  # 3DMatch convention at the 2.5 cm dense level
@@ -59,7 +59,8 @@ def crop(f: ScanFeatures, keep: np.ndarray) -> ScanFeatures:
     return ScanFeatures(dense=f.dense[kd], dense_assign=new_sp[f.dense_assign[kd]].astype(np.int32),
                         points=f.points[kp], rgb=f.rgb[kp], fpfh=f.fpfh[kp], patches=patches.astype(np.int32),
                         assign=new_sp[f.assign[kp]].astype(np.int32), sp_xyz=f.sp_xyz[keep], sp_cov=f.sp_cov[keep],
-                        sp_opacity=f.sp_opacity[keep], sp_rgb=f.sp_rgb[keep], has_color=f.has_color)
+                        sp_opacity=f.sp_opacity[keep], sp_rgb=f.sp_rgb[keep], normals=f.normals[kp],
+                        chist=f.chist[kp], has_color=f.has_color)
 
 
 def crop_pair(src: ScanFeatures, tgt: ScanFeatures, T: np.ndarray, cap: int, rng: np.random.Generator
@@ -110,8 +111,7 @@ def make_sample(src: ScanFeatures, tgt: ScanFeatures, T: np.ndarray, rng: np.ran
         off = rng.uniform(-exposure / 4, exposure / 4, 3)
         side = src if rng.random() < 0.5 else tgt
         colors[id(side)] = (_exposure(side.rgb, gain, off), _exposure(side.sp_rgb, gain, off))
-    kw = dict(sp_voxel=sp_voxel, color_space=mcfg.color_space, use_color=mcfg.use_color, backbone=mcfg.backbone,
-              kpconv_voxel=mcfg.kpconv_voxel, patch_size=mcfg.patch_size)
+    kw = dict(sp_voxel=sp_voxel, **side_kwargs(mcfg))
     cs, ct = colors.get(id(src), (None, None)), colors.get(id(tgt), (None, None))
     s_in = side_inputs(src, A=A, rgb=cs[0], sp_rgb=cs[1], **kw)
     t_in = side_inputs(tgt, rgb=ct[0], sp_rgb=ct[1], **kw)

@@ -32,7 +32,12 @@ from gegs.types import PointCloud
 class ScanSet:
     """Scans and ground-truth pairs among them.
 
-    pairs (P, 2) int: (src scan, tgt scan); T (P, 4, 4): src -> tgt; overlap (P,): smaller side.
+    pairs (P, 2) int: (src view, tgt view); T (P, 4, 4): src -> tgt; overlap (P,): smaller side.
+    Each view has ``variants`` scans (``scans[view * variants + v]``): variant 0 is the view as
+    captured; the others are re-captures (issue #20: augmentation the network sees): the raw cloud
+    with fresh depth noise along the viewing rays, moved by a random rigid ``A[scan]`` (which also
+    shifts the voxel grids) and preprocessed again, so superpoints, FPFH and Gaussians differ from
+    variant to variant. A scan's points are in its view's frame moved by ``A``.
     """
 
     name: str
@@ -40,13 +45,34 @@ class ScanSet:
     pairs: np.ndarray
     T: np.ndarray
     overlap: np.ndarray
+    variants: int = 1
+    A: np.ndarray | None = None  # (len(scans), 4, 4)
 
     def select(self, keep: np.ndarray) -> ScanSet:
-        return ScanSet(self.name, self.scans, self.pairs[keep], self.T[keep], self.overlap[keep])
+        return ScanSet(self.name, self.scans, self.pairs[keep], self.T[keep], self.overlap[keep], self.variants,
+                       self.A)
+
+    def view_pair(self, k: int, rng: np.random.Generator | None = None
+                  ) -> tuple[ScanFeatures, ScanFeatures, np.ndarray, str]:
+        """Pair ``k`` as (src scan, tgt scan, T src -> tgt, name): variant 0 without ``rng``, else a
+        random variant of each view."""
+        a, b = (int(x) for x in self.pairs[k])
+        V = self.variants
+        va = vb = 0
+        if rng is not None and V > 1:
+            va, vb = (int(x) for x in rng.integers(V, size=2))
+        ia, ib = a * V + va, b * V + vb
+        T = np.asarray(self.T[k], dtype=np.float64)
+        if self.A is not None:
+            T = self.A[ib] @ T @ np.linalg.inv(self.A[ia])
+        return self.scans[ia], self.scans[ib], T, f"{self.name}:{a}.{va}-{b}.{vb}"
 
     def save(self, path: Path) -> None:
         d: dict[str, np.ndarray] = {"pairs": self.pairs, "T": self.T, "overlap": self.overlap,
-                                    "n": np.array(len(self.scans)), "name": np.array(self.name)}
+                                    "n": np.array(len(self.scans)), "name": np.array(self.name),
+                                    "variants": np.array(self.variants)}
+        if self.A is not None:
+            d["A"] = self.A
         for k, s in enumerate(self.scans):
             d.update(s.to_npz_dict(f"s{k}_"))
         tmp = path.with_suffix(".tmp.npz")
@@ -57,7 +83,8 @@ class ScanSet:
     def load(cls, path: Path) -> ScanSet:
         with np.load(path) as d:
             scans = [ScanFeatures.from_npz(d, f"s{k}_") for k in range(int(d["n"]))]
-            return cls(str(d["name"]), scans, d["pairs"], d["T"], d["overlap"])
+            return cls(str(d["name"]), scans, d["pairs"], d["T"], d["overlap"], int(d["variants"]),
+                       d["A"] if "A" in d.files else None)
 
 
 def scan_features(cloud: PointCloud, reg: RegistrationConfig) -> ScanFeatures:
@@ -77,7 +104,7 @@ def cache_dir(folder: str = "") -> Path:
 
 def _key(kind: str, params: dict, reg: RegistrationConfig) -> str:
     rel = {"pre": reg.preprocess.voxel, "sp": reg.superpoints.voxel, "patch": reg.superpoints.patch_size,
-           "lam": reg.superpoints.normal_lambda, "pv": reg.model.point_voxel, "pp": reg.model.patch_size, "v": 2}
+           "lam": reg.superpoints.normal_lambda, "pv": reg.model.point_voxel, "pp": reg.model.patch_size, "v": 3}
     h = hashlib.sha1(json.dumps([kind, params, rel], sort_keys=True, default=str).encode()).hexdigest()[:12]
     return f"{kind}_{h}"
 
@@ -111,27 +138,64 @@ def _min_overlap(a: np.ndarray, b: np.ndarray, T: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------------- RGB-D frames
+def kinect_noise(xyz: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """Extra axial noise of a Kinect-like sensor along each point's viewing ray (camera-frame points):
+    sigma(z) = scale * (0.0012 + 0.0019 (z - 0.4)^2) m (Nguyen et al. 2012)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    z = np.abs(xyz[:, 2])
+    sigma = scale * (0.0012 + 0.0019 * (z - 0.4) ** 2)
+    r = np.linalg.norm(xyz, axis=1)
+    dz = sigma * rng.standard_normal(len(xyz))
+    return (xyz * (1.0 + dz / np.maximum(z, 1e-6) * z / np.maximum(r, 1e-6))[:, None]).astype(np.float32)
+
+
+def recapture(cloud: PointCloud, rng: np.random.Generator) -> tuple[PointCloud, np.ndarray]:
+    """A re-capture of a camera-frame cloud: fresh depth noise, then a random rigid motion ``A`` (any
+    rotation, a translation that also moves every voxel grid's offset). Returns (cloud, A)."""
+    from gegs.geometry.se3 import apply, make_T, random_rotation
+
+    xyz = kinect_noise(cloud.xyz, rng)
+    A = make_T(random_rotation(rng, np.pi * rng.random()), rng.uniform(-1.0, 1.0, 3))
+    return PointCloud(apply(A, xyz.astype(np.float64)).astype(np.float32), cloud.rgb, cloud.name), A
+
+
 def _frame_job(args):
-    folder, i, reg_dict = args
+    folder, i, reg_dict, variants = args
     from gegs.data.rgbd import RGBDSequence, frame_cloud
 
     seq = RGBDSequence.detect(folder)
-    return scan_features(frame_cloud(seq, i, voxel=0.01), RegistrationConfig.from_dict(reg_dict))
+    reg = RegistrationConfig.from_dict(reg_dict)
+    cloud = frame_cloud(seq, i, voxel=None)  # every pixel: a re-capture is voxelized anew
+    base = frame_cloud(seq, i, voxel=0.01)
+    out = [(scan_features(base, reg), np.eye(4))]
+    rng = np.random.default_rng([int(i), 31])
+    for _ in range(1, variants):
+        c, A = recapture(cloud, rng)
+        from gegs.geometry.neighbors import voxel_downsample
+
+        xyz, rgb = voxel_downsample(c.xyz, c.rgb, 0.01)
+        out.append((scan_features(PointCloud(xyz, rgb, c.name), reg), A))
+    return out
 
 
 def rgbd_frames(folder: str | Path, first: int, last: int, reg: RegistrationConfig, *, stride: int = 1,
-                max_gap: int = 150, pair_stride: int = 1, cache: str = "", workers: int = 2) -> ScanSet:
+                max_gap: int = 150, pair_stride: int = 1, cache: str = "", workers: int = 2,
+                variants: int = 1) -> ScanSet:
     """Frames ``first..last`` (every ``stride``-th) of an RGB-D folder, and their pairs (i < j, j - i <=
-    ``max_gap`` frames, every ``pair_stride``-th partner) with overlap > 0."""
+    ``max_gap`` frames, every ``pair_stride``-th partner) with overlap > 0; ``variants`` scans per
+    frame (:class:`ScanSet`: the first as captured, the others re-captured)."""
     from gegs.data.rgbd import RGBDSequence
 
     folder = str(Path(folder).resolve())
     seq = RGBDSequence.detect(folder)
     ids = [f for f in seq.frames if first <= f <= last][::stride]
-    params = {"folder": folder, "ids": ids, "gap": max_gap, "ps": pair_stride}
+    params = {"folder": folder, "ids": ids, "gap": max_gap, "ps": pair_stride, "variants": int(variants)}
 
     def build() -> ScanSet:
-        scans = _map(_frame_job, [(folder, i, reg.to_dict()) for i in ids], workers)
+        per_frame = _map(_frame_job, [(folder, i, reg.to_dict(), int(variants)) for i in ids], workers)
+        scans = [f for fr in per_frame for f, _ in fr]
+        A = np.array([a for fr in per_frame for _, a in fr]).reshape(-1, 4, 4)
+        V = int(variants)
         poses = [seq.pose(i) for i in ids]
         pairs, Ts, ovs = [], [], []
         for a in range(len(ids)):
@@ -139,49 +203,82 @@ def rgbd_frames(folder: str | Path, first: int, last: int, reg: RegistrationConf
                 if ids[b] - ids[a] > max_gap:
                     break
                 T = np.linalg.inv(poses[b]) @ poses[a]
-                o = _min_overlap(scans[a].dense, scans[b].dense, T)
+                o = _min_overlap(scans[a * V].dense, scans[b * V].dense, T)
                 if o > 0:
                     pairs.append((a, b))
                     Ts.append(T)
                     ovs.append(o)
         return ScanSet(Path(folder).name, scans, np.array(pairs, np.int64).reshape(-1, 2),
-                       np.array(Ts).reshape(-1, 4, 4), np.array(ovs, np.float32))
+                       np.array(Ts).reshape(-1, 4, 4), np.array(ovs, np.float32), V, A)
 
     return _cached("rgbd", params, reg, cache, build)
 
 
 # ----------------------------------------------------------------------------------- synthetic
 def _synth_job(args):
-    seed, overlap, reg_dict = args
-    from gegs.data.synthetic import is_eval_seed, make_pair
+    seed, overlap, reg_dict, sensor = args
+    from gegs.data.synthetic import is_eval_seed, make_pair, training_pair
 
     if is_eval_seed(seed):
         raise ValueError(f"seed {seed} is reserved for evaluation")
     reg = RegistrationConfig.from_dict(reg_dict)
-    p = make_pair(overlap=overlap, seed=seed)
+    p = training_pair(seed, overlap) if sensor else make_pair(overlap=overlap, seed=seed)
+    if p is None:  # ambiguous by construction or out of reach: skipped
+        return None
     return scan_features(p.src, reg), scan_features(p.tgt, reg), p.T_gt
 
 
 def synthetic(n: int, reg: RegistrationConfig, *, min_overlap: float = 0.1, max_overlap: float = 0.9,
-              seed0: int = 0, cache: str = "", workers: int = 2) -> ScanSet:
-    """``n`` synthetic pairs, seeds ``seed0..seed0+n-1`` (all < 9000), overlap uniform in the range."""
-    from gegs.data.synthetic import EVAL_SEED_START
+              seed0: int = 0, cache: str = "", workers: int = 2, sensor: bool = True, chunk: int = 100,
+              split: str = "train") -> ScanSet:
+    """Synthetic pairs of seeds ``seed0..seed0+n-1`` (training seeds only: below 5000, the selection
+    seeds 5000-5999 and evaluation seeds >= 9000 are refused), overlap uniform in the range. With
+    ``sensor`` each seed draws its own camera, sensor and room and ambiguous pairs are dropped
+    (:func:`gegs.data.synthetic.training_pair`), so fewer than ``n`` pairs may come back. Cached in
+    chunks of ``chunk`` seeds, so a longer list reuses the chunks it shares with a shorter one.
+    ``split='select'`` takes the checkpoint-selection seeds instead (``seed0`` counts from 5000)."""
+    from gegs.data.synthetic import SELECTION_SEEDS
 
-    if seed0 + n > EVAL_SEED_START:
-        raise ValueError(f"synthetic training seeds must stay below {EVAL_SEED_START}")
-    rng = np.random.default_rng(12345 + seed0)
-    jobs = [(seed0 + k, round(float(rng.uniform(max(min_overlap, 0.1), min(max_overlap, 0.9))), 3), reg.to_dict())
-            for k in range(n)]
+    if split == "select":
+        seed0 += SELECTION_SEEDS.start
+        lo, hi = SELECTION_SEEDS.start, SELECTION_SEEDS.stop
+    elif split == "train":
+        lo, hi = 0, SELECTION_SEEDS.start
+    else:
+        raise ValueError(f"split must be 'train' or 'select', got {split!r}")
+    if seed0 < lo or seed0 + n > hi:
+        raise ValueError(f"synthetic {split} seeds must lie in [{lo}, {hi}): seeds < {SELECTION_SEEDS.start} train, "
+                         f"{SELECTION_SEEDS.start}-{SELECTION_SEEDS.stop - 1} select checkpoints, >= 9000 report")
+    parts = []
+    for c0 in range(seed0, seed0 + n, chunk):
+        seeds = range(c0, min(c0 + chunk, seed0 + n))
+        rng = np.random.default_rng(12345 + c0)
+        jobs = [(s, round(float(rng.uniform(max(min_overlap, 0.1), min(max_overlap, 0.9))), 3), reg.to_dict(), sensor)
+                for s in seeds]
 
-    def build() -> ScanSet:
-        out = _map(_synth_job, jobs, workers)
-        scans = [s for a, b, _ in out for s in (a, b)]
-        Ts = np.array([T for _, _, T in out]).reshape(-1, 4, 4)
-        pairs = np.array([(2 * k, 2 * k + 1) for k in range(len(out))], np.int64).reshape(-1, 2)
-        ovs = np.array([_min_overlap(scans[a].dense, scans[b].dense, T) for (a, b), T in zip(pairs, Ts)], np.float32)
-        return ScanSet("synthetic", scans, pairs, Ts, ovs)
+        def build(jobs=jobs) -> ScanSet:
+            out = [o for o in _map(_synth_job, jobs, workers) if o is not None]
+            scans = [s for a, b, _ in out for s in (a, b)]
+            Ts = np.array([T for _, _, T in out]).reshape(-1, 4, 4)
+            pairs = np.array([(2 * k, 2 * k + 1) for k in range(len(out))], np.int64).reshape(-1, 2)
+            ovs = np.array([_min_overlap(scans[a].dense, scans[b].dense, T) for (a, b), T in zip(pairs, Ts)],
+                           np.float32)
+            return ScanSet("synthetic", scans, pairs, Ts, ovs)
 
-    return _cached("synth", {"jobs": [j[:2] for j in jobs]}, reg, cache, build)
+        parts.append(_cached("synth", {"jobs": [j[:2] for j in jobs], "sensor": sensor}, reg, cache, build))
+    return concat("synthetic", parts)
+
+
+def concat(name: str, sets: list[ScanSet]) -> ScanSet:
+    """One ScanSet of several with one variant per view (synthetic chunks)."""
+    scans, pairs, Ts, ovs = [], [], [], []
+    for s in sets:
+        pairs.append(np.asarray(s.pairs).reshape(-1, 2) + len(scans))
+        scans += s.scans
+        Ts.append(np.asarray(s.T).reshape(-1, 4, 4))
+        ovs.append(np.asarray(s.overlap, np.float32))
+    cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)  # noqa: E731
+    return ScanSet(name, scans, cat(pairs, (0, 2)).astype(np.int64), cat(Ts, (0, 4, 4)), cat(ovs, (0,)))
 
 
 # ----------------------------------------------------------------------------------- 3DMatch layouts

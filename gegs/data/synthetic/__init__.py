@@ -52,7 +52,8 @@ from gegs.data.synthetic.pairs import demo_pair, flat_wall_pair, make_pair
 from gegs.data.synthetic.scan import scan
 from gegs.data.synthetic.scene import Scene, SceneObject, make_scene
 from gegs.data.synthetic.textures import Texture, fbm, value_noise
+from gegs.data.synthetic.training import SELECTION_SEEDS, seed_split, sensor_config, training_pair
 
-__all__ = ["DEMO_OVERLAP", "DEMO_SEED", "EVAL_SEED_START", "Intrinsics", "Scene", "SceneObject", "SynthConfig", "Texture",
+__all__ = ["DEMO_OVERLAP", "DEMO_SEED", "EVAL_SEED_START", "Intrinsics", "SELECTION_SEEDS", "Scene", "SceneObject", "SynthConfig", "Texture",
            "demo_pair", "fbm", "flat_wall_pair", "is_eval_seed", "look_at_cam_to_world", "make_pair", "make_scene", "scan",
-           "training_seeds", "value_noise"]
+           "seed_split", "sensor_config", "training_pair", "training_seeds", "value_noise"]

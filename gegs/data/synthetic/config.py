@@ -85,6 +85,16 @@ class SynthConfig:
         ceiling: build a ceiling (else rays that go up see nothing).
         n_furniture: inclusive range of furniture pieces, within [0, 20].
         max_paths: re-seeded camera-2 paths tried before giving up, in [1, 20].
+        grazing_dropout: Kinect-like missing returns at grazing incidence, in [0, 1]: a pixel whose
+            ray meets the surface at incidence cosine c is lost with probability
+            ``grazing_dropout * clip((0.35 - c) / 0.35, 0, 1)`` (0 = off, the default).
+        dark_dropout: missing returns on dark surfaces, in [0, 1]: lost with probability
+            ``dark_dropout * clip((0.15 - luminance) / 0.15, 0, 1)`` (0 = off).
+        depth_quantization: disparity quantization of a structured-light sensor, in [0, 0.01]
+            (1/m): measured depth is rounded to steps of ``depth_quantization * z^2`` (Kinect v1:
+            ~0.0028; 0 = off).
+        white_balance: strength in [0, 1] of a per-channel white-balance change of the *source*
+            scan (gains within about [0.85, 1.18]), on top of the target's exposure change (0 = off).
     """
 
     overlap: float = 0.5
@@ -106,6 +116,10 @@ class SynthConfig:
     ceiling: bool = True
     n_furniture: tuple[int, int] = (3, 7)
     max_paths: int = 6
+    grazing_dropout: float = 0.0
+    dark_dropout: float = 0.0
+    depth_quantization: float = 0.0
+    white_balance: float = 0.0
 
     def validate(self) -> SynthConfig:
         """Check every field; raises ConfigError naming the first bad one. Returns self."""
@@ -155,6 +169,10 @@ class SynthConfig:
         span("room_height", 2.0, 6.0)
         span("n_furniture", 0, 20)
         integer("max_paths", 1, 20)
+        num("grazing_dropout", 0.0, 1.0)
+        num("dark_dropout", 0.0, 1.0)
+        num("depth_quantization", 0.0, 0.01)
+        num("white_balance", 0.0, 1.0)
         return self
 
     @property

@@ -162,6 +162,10 @@ def make_pair(config: SynthConfig | None = None, **overrides: Any) -> Pair:
     gains, offsets = _exposure(np.random.default_rng(streams["exposure"]), config.exposure_strength)
     if config.exposure_strength > 0:
         tgt.rgb = np.clip(tgt.rgb * gains.astype(np.float32) + offsets.astype(np.float32), 0.0, 1.0).astype(np.float32)
+    wb = np.ones(3)
+    if config.white_balance > 0:  # the source camera's own white balance (per channel, mean 1)
+        wb = np.exp(config.white_balance * np.random.default_rng([seed, 77]).uniform(-0.17, 0.17, 3))
+        src.rgb = np.clip(src.rgb * wb.astype(np.float32), 0.0, 1.0).astype(np.float32)
     T_gt = invert(P2) @ P1
     ov_src, ov_tgt = src_ov.ratio(tgt.xyz, T_gt)  # == overlap_ratio(src.xyz, tgt.xyz, T_gt)
     if abs(min(ov_src, ov_tgt) - target) > _TOL_LAST:  # cannot happen: same points as measured
@@ -187,6 +191,7 @@ def make_pair(config: SynthConfig | None = None, **overrides: Any) -> Pair:
         "n_objects": len(scene.objects),
         "depth_noise": [float(config.depth_noise), float(config.depth_noise_quad)],
         "color_noise": float(config.color_noise),
+        "white_balance_src": wb.tolist(),
         "search": {"path": path_index, "s": s_best, "evals": n_evals, **path.as_dict()},
         "n_src": len(src),
         "n_tgt": len(tgt),

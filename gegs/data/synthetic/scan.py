@@ -68,11 +68,20 @@ def scan(
         z_meas = z_true + sigma * rng.standard_normal(n_pix)
     else:
         z_meas = z_true
+    if config.depth_quantization > 0:  # structured light: disparity steps, i.e. depth steps ~ z^2
+        step = np.maximum(config.depth_quantization * z_meas**2, 1e-6)
+        z_meas = np.round(z_meas / step) * step
     keep = finite & (z_meas > config.min_depth) & (z_meas < config.max_depth)
-    xyz = d_cam[keep] * z_meas[keep, None]
+    dropout = config.grazing_dropout > 0 or config.dark_dropout > 0
+    if dropout:  # drawn after the noises above, so a scan without dropout is unchanged
+        u_drop = rng.random(n_pix)
+    if config.grazing_dropout > 0:
+        d_unit = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
+        cos_inc = np.abs(np.einsum("ij,ij->i", d_unit, np.where(finite[:, None], hit["normal"], 0.0)))
+        keep &= u_drop >= config.grazing_dropout * np.clip((0.35 - cos_inc) / 0.35, 0.0, 1.0)
     rgb = None
-    if with_color:
-        cnoise = rng.standard_normal((n_pix, 3)) if config.color_noise > 0 else None
+    if with_color or config.dark_dropout > 0:
+        cnoise = rng.standard_normal((n_pix, 3)) if (with_color and config.color_noise > 0) else None
         p_world = P[:3, 3] + d_world[keep] * z_true[keep, None]
         obj = hit["obj"][keep]
         normals = hit["normal"][keep]
@@ -83,9 +92,18 @@ def scan(
         if config.lighting > 0:
             s = scene.shade(p_world, normals)
             rgb *= (1.0 + config.lighting * (s - 1.0))[:, None]
+        if config.dark_dropout > 0:  # low-albedo surfaces return too little IR
+            lum = rgb @ np.array([0.299, 0.587, 0.114])
+            lost = u_drop[keep] < config.dark_dropout * np.clip((0.15 - lum) / 0.15, 0.0, 1.0)
+            idx = np.nonzero(keep)[0]
+            keep[idx[lost]] = False
+            rgb = rgb[~lost]
         if cnoise is not None:
             rgb += config.color_noise * cnoise[keep]
         rgb = np.clip(rgb, 0.0, 1.0)
+        if not with_color:
+            rgb = None
+    xyz = d_cam[keep] * z_meas[keep, None]
     if len(xyz) == 0:
         return PointCloud(np.zeros((0, 3), np.float32), None if rgb is None else np.zeros((0, 3), np.float32), name)
     xyz_d, rgb_d = voxel_downsample(xyz, rgb, config.voxel)
