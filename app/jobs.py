@@ -407,11 +407,13 @@ class JobManager:
             each event before the event recorder (the scene should not wait for the JSON of a large
             cloud); those with a ``close()`` are closed (drained) before the job is marked final, so a
             final job's recording is complete.
+        max_pipelines: pipelines kept built, one per distinct job config (:meth:`pipeline`): a second job
+            with a config already seen pays no start-up (weights, warm-up).
     """
 
     def __init__(self, store: JobStore, pair_loader: Callable[[str], Pair], workers: int = 2,
                  observers_factory: Callable[[Job], list[Observer]] | None = None,
-                 max_seconds: float | None = DEFAULT_MAX_SECONDS) -> None:
+                 max_seconds: float | None = DEFAULT_MAX_SECONDS, max_pipelines: int = 4) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         if max_seconds is not None and not max_seconds > 0:
@@ -426,6 +428,9 @@ class JobManager:
         self._conds: dict[str, threading.Condition] = {}
         self._cancels: dict[str, threading.Event] = {}
         self._pairs: dict[str, Pair] = {}
+        self._pipelines: dict[str, Pipeline] = {}
+        self._pipe_lock = threading.Lock()
+        self.max_pipelines = max_pipelines
         self._closed = False
         self._threads = [threading.Thread(target=self._worker, name=f"gegs-job-worker-{i}", daemon=True)
                          for i in range(workers)]
@@ -602,8 +607,8 @@ class JobManager:
                     pair = self.pair_loader(job.pair_id)
                 extra = list(self.observers_factory(job)) if self.observers_factory is not None else []
                 try:
-                    pipe = Pipeline(RegistrationConfig.from_dict(job.config), observers=[*extra, self._recorder(job)])
-                    result = pipe.run(pair, run_id=job.id, cancel=cancel)
+                    pipe = self.pipeline(job.config)
+                    result = pipe.run(pair, run_id=job.id, cancel=cancel, observers=[*extra, self._recorder(job)])
                 finally:
                     for obs in extra:
                         close = getattr(obs, "close", None)
@@ -631,6 +636,20 @@ class JobManager:
             with self._lock:
                 self._cancels.pop(job_id, None)
                 self._pairs.pop(job_id, None)
+
+    def pipeline(self, config: dict[str, Any] | None) -> Pipeline:
+        """The pipeline for a job config, built once (weights, warm-up) and reused by every job with
+        the same config, concurrently too (runs keep their state to themselves; their observers are
+        per run). The ``max_pipelines`` most recently used stay built."""
+        key = json.dumps(config or {}, sort_keys=True, default=str)
+        with self._pipe_lock:
+            pipe = self._pipelines.pop(key, None)
+            if pipe is None:
+                pipe = Pipeline(RegistrationConfig.from_dict(config))
+            self._pipelines[key] = pipe  # most recent last
+            while len(self._pipelines) > self.max_pipelines:
+                self._pipelines.pop(next(iter(self._pipelines)))
+            return pipe
 
     def _recorder(self, job: Job) -> Observer:
         cond = self._cond(job.id)

@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import sys
+import threading
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -121,6 +122,11 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
                                        max_seconds=job_timeout_s)
         lines = []
         tq = f"?token={token}" if token else ""
+        if not demo_job:  # build the default pipeline (weights, warm-up) now, not at the first job
+            from app.api import with_app_defaults
+
+            threading.Thread(target=_prebuild, args=(app.state.manager, with_app_defaults({})), daemon=True,
+                             name="gegs-pipeline-prebuild").start()
         if demo_job:
             from app.api import with_app_defaults
 
@@ -209,6 +215,13 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
 
 
 MIN_FREE_BYTES = 4 << 20
+
+
+def _prebuild(manager: JobManager, config: dict) -> None:
+    try:
+        manager.pipeline(config)
+    except Exception:  # the first job will say what is wrong
+        log.exception("could not build the default pipeline at start-up")
 
 
 def recording_check(job: Job, path: Path) -> None:

@@ -275,7 +275,7 @@ class TrainConfig:
     val_last: int = _f(449, range=(0, 1_000_000),
                        doc="last frame of the validation pairs (inclusive); 450-499 are the report split, which "
                            "chooses nothing")
-    val_synthetic: int = _f(16, range=(0, 1000), doc="synthetic checkpoint-selection pairs (seeds 5000-...) in validation")
+    val_synthetic: int = _f(40, range=(0, 1000), doc="synthetic checkpoint-selection pairs (seeds 5000-...) in validation")
     real_variants: int = _f(3, range=(1, 16), doc="scans per real frame: as captured + re-captures (fresh depth "
                                                   "noise, random pose and grid offset, features recomputed)")
     synthetic_sensor: bool = _f(True, doc="per-seed camera, Kinect-like sensor and room, ambiguous pairs dropped "

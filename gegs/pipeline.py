@@ -117,11 +117,14 @@ def make_matcher(cfg: RegistrationConfig):
 
 
 class Pipeline:
-    """Runs registrations with one config and a set of observers."""
+    """Runs registrations with one config. Built once (weights, warm-up), then ``run`` as often as
+    needed, from several threads at once: a run's state lives in the run, and observers can be given
+    per run (``run(pair, observers=[...])``) on top of the pipeline's own, so a server keeps one
+    pipeline per config instead of building one per job."""
 
     def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
         self.config = check_config(config or RegistrationConfig())
-        self.emit = Dispatcher(observers)
+        self.emit = Dispatcher(observers)  # the pipeline's own observers (every run); add() more
         from gegs.warmup import warm_up
 
         t0 = time.perf_counter()
@@ -129,28 +132,31 @@ class Pipeline:
         self.fallback = (FPFHMatcher(self.config.fpfh) if self.config.matcher == "learned"
                          and self.config.matcher_fallback else None)
         self._startup = time.perf_counter() - t0 + warm_up(self.config.fine.enabled, self.config.device)
+        self._startup_lock = threading.Lock()
 
     def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,
-            cancel: threading.Event | None = None) -> RegistrationResult:
+            cancel: threading.Event | None = None, observers: list[Observer] | tuple = ()) -> RegistrationResult:
         """Register ``pair.src`` onto ``pair.tgt``. Emits Finished on a result (even an unsuccessful
-        one) and Failed (then re-raises) on bad input, cancellation or a bug."""
+        one) and Failed (then re-raises) on bad input, cancellation or a bug, to the pipeline's
+        observers and to this run's ``observers``."""
         rid = run_id or uuid.uuid4().hex[:12]
+        emit = self.emit if not observers else _Both(self.emit, Dispatcher(observers))
         try:
-            result = self._run(pair, init, rid, cancel)
+            result = self._run(pair, init, rid, cancel, emit)
         except Cancelled as e:
-            self.emit(Failed(run_id=rid, error=str(e) or "cancelled", kind="cancelled"))
+            emit(Failed(run_id=rid, error=str(e) or "cancelled", kind="cancelled"))
             raise
         except GegsError as e:
-            self.emit(Failed(run_id=rid, error=str(e), kind="input"))
+            emit(Failed(run_id=rid, error=str(e), kind="input"))
             raise
         except Exception as e:
-            self.emit(Failed(run_id=rid, error=f"{type(e).__name__}: {e}", kind="internal"))
+            emit(Failed(run_id=rid, error=f"{type(e).__name__}: {e}", kind="internal"))
             raise
-        self.emit(Finished(run_id=rid, result=result))
+        emit(Finished(run_id=rid, result=result))
         return result
 
     # -------------------------------------------------------------------------------------------
-    def _run(self, pair: Pair, init, rid: str, cancel) -> RegistrationResult:
+    def _run(self, pair: Pair, init, rid: str, cancel, emit) -> RegistrationResult:
         cfg = self.config
         timings: dict[str, float] = {}
         t_start = time.perf_counter()
@@ -164,14 +170,14 @@ class Pipeline:
             timings[name] = timings.get(name, 0.0) + (t1 - t0)
             return t1
 
-        self.emit(PairLoaded(run_id=rid, name=pair.name, src_xyz=pair.src.xyz, src_rgb=pair.src.colors_or_grey(),
+        emit(PairLoaded(run_id=rid, name=pair.name, src_xyz=pair.src.xyz, src_rgb=pair.src.colors_or_grey(),
                              tgt_xyz=pair.tgt.xyz, tgt_rgb=pair.tgt.colors_or_grey(), T_gt=pair.T_gt))
         if cfg.coarse == "none":
             if init is None:
                 raise ConfigError("coarse 'none' needs a start pose (init)")
             T = np.asarray(init, dtype=np.float64)
             result = RegistrationResult(T, T, True, "coarse stage skipped; start pose given", 0, 0.0, "init")
-            self._fine(pair, result, None, rid, cancel, timings)
+            self._fine(pair, result, None, rid, cancel, timings, emit)
             timings["total"] = time.perf_counter() - t_start
             self._startup_timing(timings)
             result.timings = timings
@@ -184,7 +190,7 @@ class Pipeline:
             sc = build_superpoints(cloud, cfg.preprocess, cfg.superpoints)
             sides[side] = sc
             g = sc.gaussians
-            self.emit(SuperpointGaussians(run_id=rid, side=side, means=g.means, covariances=g.covariances,
+            emit(SuperpointGaussians(run_id=rid, side=side, means=g.means, covariances=g.covariances,
                                           rgb=g.rgb, opacity=g.opacity))
             check()
         t = lap("superpoints", t)
@@ -204,8 +210,8 @@ class Pipeline:
             if ok2:
                 m, est, patches, used = m2, est2, patches2, "fpfh"
                 ok, reason = ok2, f"{reason2} (training-free matcher; the learned one: {reason})"
-        self._emit_matches(rid, pair, src, tgt, m)
-        self.emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
+        self._emit_matches(emit, rid, pair, src, tgt, m)
+        emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
                              inlier_ratio=est.inlier_ratio))
         check()
 
@@ -217,14 +223,14 @@ class Pipeline:
         T_coarse = est.T
         if cfg.gaussian_registration.enabled and est.n_inliers >= 3:
             T_coarse, kept = self._gaussian_registration(src, tgt, est, details)
-            self.emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
+            emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
                                  inlier_ratio=est.inlier_ratio, kept=kept))
             t = lap("gaussian_registration", t)
 
         result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
                                     est.method, timings, [], {}, details)
         if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
-            self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings)
+            self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings, emit)
         timings["total"] = time.perf_counter() - t_start
         self._startup_timing(timings)
         self._with_metrics(result, pair)
@@ -244,9 +250,10 @@ class Pipeline:
     def _startup_timing(self, timings: dict[str, float]) -> None:
         """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
         before its first run, outside ``total``; 0 on later runs."""
-        timings["startup"], self._startup = self._startup, 0.0
+        with self._startup_lock:  # exactly one run reports it, also when runs start together
+            timings["startup"], self._startup = self._startup, 0.0
 
-    def _emit_matches(self, rid: str, pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> None:
+    def _emit_matches(self, emit, rid: str, pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> None:
         """Correspondences (superpoint, point) and the descriptor-similarity Attention event. With
         ground truth, inlier masks for the viewers; nothing in the pipeline reads them."""
         gt = pair.T_gt
@@ -254,15 +261,15 @@ class Pipeline:
         if gt is not None:
             sp_inl = _residual(gt, src.superpoints[m.sp_src], tgt.superpoints[m.sp_tgt]) < self.config.superpoints.voxel
             pt_inl = _residual(gt, m.src_xyz, m.tgt_xyz) < metrics.IR_THRESHOLD
-        self.emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
+        emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
                                   scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
                                   tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
-        self.emit(Attention(run_id=rid, layer=0, kind="match" if m.attention else "descriptor", side="src",
+        emit(Attention(run_id=rid, layer=0, kind="match" if m.attention else "descriptor", side="src",
                             query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
         for layer, kind, side, key_idx, weights in m.attention:  # the learned network's self/cross layers
-            self.emit(Attention(run_id=rid, layer=layer, kind=kind, side=side, query_idx=np.arange(len(key_idx)),
+            emit(Attention(run_id=rid, layer=layer, kind=kind, side=side, query_idx=np.arange(len(key_idx)),
                                 key_idx=key_idx, weights=weights))
-        self.emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
+        emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
                                   src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
 
     def _gaussian_registration(self, src: SuperpointCloud, tgt: SuperpointCloud, est: Estimate,
@@ -287,7 +294,7 @@ class Pipeline:
                                             "kept": kept, "rejected": g.rejected}
         return (g.T if kept else est.T), kept
 
-    def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings) -> None:
+    def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings, emit) -> None:
         """Run the fine stage from ``result.transform``, emitting one RefineStep per iteration."""
         from gegs.registration.fine import refine
 
@@ -295,12 +302,12 @@ class Pipeline:
         t0 = time.perf_counter()
 
         def on_step(it: FineIteration, images):
-            self.emit(RefineStep(run_id=rid, iteration=it.iteration, T=np.asarray(it.T), loss_photo=it.loss_photo,
+            emit(RefineStep(run_id=rid, iteration=it.iteration, T=np.asarray(it.T), loss_photo=it.loss_photo,
                                  loss_geo=it.loss_geo, loss_total=it.loss_total, renders=images, level=it.level,
                                  voxel=it.voxel, photometric=bool(it.n_pix)))
 
         def on_views(v) -> None:
-            self.emit(RenderViews(run_id=rid, names=tuple(f"view{k}" for k in range(len(v.viewmats))),
+            emit(RenderViews(run_id=rid, names=tuple(f"view{k}" for k in range(len(v.viewmats))),
                                   viewmats=np.asarray(v.viewmats), Ks=np.asarray(v.Ks), width=int(v.width),
                                   height=int(v.height)))
 
@@ -376,6 +383,17 @@ class Pipeline:
 def register(pair: Pair, config: RegistrationConfig | None = None, observers=(), **kw) -> RegistrationResult:
     """One-shot convenience: ``Pipeline(config, observers).run(pair, **kw)``."""
     return Pipeline(config, observers).run(pair, **kw)
+
+
+class _Both:
+    """The pipeline's observers, then a run's own."""
+
+    def __init__(self, *dispatchers: Dispatcher) -> None:
+        self.dispatchers = dispatchers
+
+    def __call__(self, event) -> None:
+        for d in self.dispatchers:
+            d(event)
 
 
 def _inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:

@@ -199,6 +199,30 @@ def test_failing_jobs_do_not_hang_or_break_the_workers(tmp_path, pair, tiny_pair
         mgr.shutdown()
 
 
+def test_jobs_with_one_config_share_one_pipeline_and_its_start_up(tmp_path, pairs):
+    """The second job of a config pays no start-up (weights, warm-up: timings.startup ~0), the events of
+    two jobs on one pipeline stay with their own job, and another config gets its own pipeline."""
+    mgr = JobManager(JobStore(tmp_path), pairs.__getitem__, workers=2, max_pipelines=2)
+    try:
+        first = mgr.wait(mgr.submit("demo", FAST).id, TIMEOUT)
+        a, b = mgr.submit("demo", FAST), mgr.submit("demo", FAST)
+        ja, jb = mgr.wait(a.id, TIMEOUT), mgr.wait(b.id, TIMEOUT)
+        assert first.status == ja.status == jb.status == "done"
+        assert first.result["timings"]["startup"] > 0
+        assert ja.result["timings"]["startup"] == 0 and jb.result["timings"]["startup"] == 0
+        assert mgr.pipeline(FAST) is mgr.pipeline(dict(FAST))
+        for j in (ja, jb):  # each job's stream holds its own run only
+            ev = mgr.events(j.id)
+            assert {e["data"]["run_id"] for e in ev if "run_id" in e.get("data", {})} == {j.id}
+            assert sum(e["type"] == "Finished" for e in ev) == 1
+        other = {"fine": {"enabled": False}, "coarse": "ransac"}
+        assert mgr.pipeline(other) is not mgr.pipeline(FAST)
+        mgr.pipeline({"fine": {"enabled": False}, "estimator": {"min_inliers": 5}})  # a third: the oldest goes
+        assert len(mgr._pipelines) == 2
+    finally:
+        mgr.shutdown()
+
+
 def test_an_exception_inside_the_pipeline_fails_only_that_job(tmp_path, pair):
     bad = Pair(PointCloud(np.zeros((0, 3), np.float32)), pair.tgt, name="empty")
     mgr = JobManager(JobStore(tmp_path), {"demo": pair, "empty": bad}.__getitem__, workers=1)

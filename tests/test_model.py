@@ -171,6 +171,24 @@ def test_sinkhorn_rows_and_columns_are_normalized():
         assert torch.allclose(cols.sum(0), torch.ones(n), atol=1e-3)
 
 
+def test_sinkhorn_without_gradients_equals_the_log_domain_iterations():
+    """Inference's matrix-scaling Sinkhorn is the training's log-domain one, to 1e-5 in probability."""
+    from gegs.model.matching import log_sinkhorn
+
+    g = torch.Generator().manual_seed(1)
+    scores = torch.randn(16, 12, 9, generator=g) * 4  # scores of a trained matcher span ~+-15
+    ms = torch.rand(16, 12, generator=g) > 0.3
+    mt = torch.rand(16, 9, generator=g) > 0.3
+    ms[3] = False  # an empty patch too
+    with torch.enable_grad():
+        ref = log_sinkhorn(scores, ms, mt, torch.tensor(1.0), 20)
+    with torch.no_grad():
+        fast = log_sinkhorn(scores, ms, mt, torch.tensor(1.0), 20)
+    assert (ref.exp() - fast.exp()).abs().max() < 1e-5
+    keep = ref > -30
+    assert (ref - fast)[keep].abs().max() < 1e-3 and keep.sum() > 100
+
+
 def test_patch_overlaps_hand_case():
     # two patches per side; under T the source patch 0 lands exactly on target patch 1, patch 1 nowhere
     src = np.array([[0, 0, 0], [0.01, 0, 0], [5, 5, 5]], np.float64)

@@ -44,7 +44,7 @@ def test_resume_gives_the_same_next_loss(tmp_path, shared_data):
     assert np.allclose(la, lb, rtol=1e-5, atol=1e-6), (la, lb)
     assert len(set(np.round(la, 6))) > 1  # the losses move: the comparison can fail
     # the best checkpoint carries its model config and validation figures
-    from gegs.train.checkpoint import load
+    from gegs.model.checkpoint import load
 
     ck = load(tmp_path / "straight" / "best.pt")
     assert ck["model_config"]["dim"] == 32 and "rr" in ck["meta"]["val"]
@@ -79,14 +79,17 @@ def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
     from gegs.config import RegistrationConfig
     from gegs.data.pairs import load_pair
     from gegs.pipeline import Pipeline
-    from gegs.train.checkpoint import SHIPPED, load
+    from gegs.model.checkpoint import SHIPPED, load
 
     assert SHIPPED.is_file() and SHIPPED.stat().st_size < 25e6
     ck = load(SHIPPED)
     assert "val" in ck["meta"] and ck["model_config"]["lora_rank"] == 0
-    cfg = RegistrationConfig.from_dict({"matcher": "learned", "fine": {"enabled": False}})
+    # a room the network never saw (ICL-NUIM: rendered, another camera), the training-free fallback off:
+    # the pose is the learned matcher's own
+    cfg = RegistrationConfig.from_dict({"matcher": "learned", "matcher_fallback": False, "fine": {"enabled": False}})
     events = []
-    res = Pipeline(cfg, observers=[events.append]).run(load_pair(shared_data / "pairs" / "7scenes_redkitchen_f0008_f0057.npz"))
+    res = Pipeline(cfg, observers=[events.append]).run(load_pair(shared_data / "pairs" / "icl_lr1_f0000_f0060_clean_pseudogt.npz"))
+    assert res.details["matcher"] == "learned"
     assert res.success and res.metrics["rre_deg"] < 5 and res.metrics["rte_m"] < 0.1
     att = [e for e in events if type(e).__name__ == "Attention"]
     assert {(a.kind, a.side) for a in att} >= {("self", "src"), ("self", "tgt"), ("cross", "src"), ("cross", "tgt")}

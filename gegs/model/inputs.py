@@ -151,7 +151,7 @@ def descriptor(fpfh: np.ndarray, chist: np.ndarray, color_weight: float = 0.6) -
 
 def scan_features(sc, *, point_voxel: float, patch_size: int) -> ScanFeatures:
     """``sc``: a SuperpointCloud. FPFH radii follow the training-free matcher (2 and 5 voxels)."""
-    from gegs.registration.features import describe
+    from gegs.geometry.features import describe
 
     d = describe(sc.xyz, sc.rgb, voxel=point_voxel, color_bins=0)
     part = partition(d.xyz, sc.superpoints, patch_size)
@@ -170,7 +170,7 @@ def scan_features(sc, *, point_voxel: float, patch_size: int) -> ScanFeatures:
 def neighbourhood_histograms(xyz: np.ndarray, rgb: np.ndarray, point_voxel: float) -> np.ndarray:
     """The training-free matcher's color block at the point level (same radius and bins as
     ``FPFHMatcherConfig``'s defaults: 5 voxels, 6 bins per HSV channel). (N, 18) float32."""
-    from gegs.registration.features import color_histograms
+    from gegs.geometry.features import color_histograms
 
     return color_histograms(np.asarray(xyz), np.clip(np.asarray(rgb), 0, 1), point_voxel * 5.0, 6)
 

@@ -28,7 +28,7 @@ class LearnedMatcher:
 
     def __init__(self, mcfg, sp_voxel: float, device: str = "cpu") -> None:
         from gegs.errors import ConfigError, InputError
-        from gegs.train.checkpoint import load_model
+        from gegs.model.checkpoint import load_model
 
         try:
             self.net, self.mcfg, self.meta = load_model(mcfg.weights or None, device)

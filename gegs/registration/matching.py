@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gegs.geometry.subsample import partition
-from gegs.registration.features import DescribedCloud
+from gegs.geometry.features import DescribedCloud
 
 
 @dataclass
@@ -155,7 +155,7 @@ class FPFHMatcher:
     def __call__(self, src, tgt) -> tuple[Matches, DescribedCloud, DescribedCloud]:
         """src, tgt: :class:`gegs.registration.superpoints.SuperpointCloud` -> matches and the
         descriptor-level clouds the match indices refer to."""
-        from gegs.registration.features import describe
+        from gegs.geometry.features import describe
 
         c = self.cfg
         use_color = src.has_color and tgt.has_color

@@ -36,7 +36,7 @@ from gegs.config import RegistrationConfig, TrainConfig
 from gegs.model.gegs_pcr import GeGSPCR, build_model
 from gegs.model.lora import enable_lora
 from gegs.model.losses import circle_loss, point_labels, point_loss
-from gegs.train import checkpoint
+from gegs.model import checkpoint
 from gegs.train.samples import TrainSample, make_sample
 from gegs.train.sources import ScanSet
 
@@ -162,10 +162,19 @@ def validate(net: GeGSPCR, val: ScanSet, keep: np.ndarray, cfg: TrainConfig, reg
 
 
 def val_subset(val: ScanSet, n: int, min_overlap: float = 0.1) -> np.ndarray:
-    k = np.nonzero(val.overlap >= min_overlap)[0]
-    if len(k) <= n:
-        return k
-    return k[np.linspace(0, len(k) - 1, n).round().astype(int)]
+    """``n`` validation pairs, half of them at 10-30% overlap where there are enough (evenly spaced in
+    each bin): consecutive frames overlap mostly > 30%, and a subset drawn evenly over all pairs
+    chose checkpoints on easy pairs alone (1 of 48 below 30%)."""
+    lo = np.nonzero((val.overlap >= min_overlap) & (val.overlap < 0.3))[0]
+    hi = np.nonzero(val.overlap >= 0.3)[0]
+    if len(lo) + len(hi) <= n:
+        return np.concatenate([lo, hi])
+
+    def even(k: np.ndarray, m: int) -> np.ndarray:
+        return k if len(k) <= m else k[np.linspace(0, len(k) - 1, m).round().astype(int)]
+
+    a = even(lo, n // 2)
+    return np.sort(np.concatenate([a, even(hi, n - len(a))]))
 
 
 def load_sources(cfg: TrainConfig, reg: RegistrationConfig) -> tuple[list[ScanSet], ScanSet | None, ScanSet]:
@@ -184,7 +193,7 @@ def load_sources(cfg: TrainConfig, reg: RegistrationConfig) -> tuple[list[ScanSe
     val = sources.rgbd_frames(seq, cfg.val_first, cfg.val_last, reg, stride=cfg.val_stride, max_gap=10**6,
                               cache=cfg.cache)
     if cfg.val_synthetic:  # the checkpoint-selection seeds (5000-5999): rooms training never saw
-        vs = sources.synthetic(cfg.val_synthetic, reg, min_overlap=0.1, max_overlap=0.6, cache=cfg.cache,
+        vs = sources.synthetic(cfg.val_synthetic, reg, min_overlap=0.1, max_overlap=0.45, cache=cfg.cache,
                                split="select")
         val = sources.concat("validation", [_one_variant(val), vs])
     return real, synth, val
