@@ -412,7 +412,7 @@ class JobScene:
     def _on_Attention(self, ev: Attention) -> None:
         """Keep one map per (kind, layer, side); the dropdown picks which one is drawn. The training-free
         matcher sends one 'descriptor' map (similarity of a superpoint's descriptor to the other side's);
-        the learned network will send its self/cross attention layers through the same event."""
+        the learned network sends its self/cross attention layers through the same event."""
         what = {"descriptor": "descriptor similarity", "match": "superpoint match scores"}.get(
             ev.kind, f"{ev.kind} attention, layer {ev.layer}")
         label = f"{what} ({ev.side} queries)"

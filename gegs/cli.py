@@ -149,8 +149,11 @@ def cmd_register(args: argparse.Namespace) -> int:
         cfg.matcher = args.matcher
     if args.weights:
         cfg.model.weights = args.weights
-    cfg.coarse = args.coarse
-    cfg.device = args.device
+    # only what the user typed overrides --config (the flags default to None, not to the config's defaults)
+    if args.coarse is not None:
+        cfg.coarse = args.coarse
+    if args.device is not None:
+        cfg.device = args.device
     if args.no_gaussian:
         cfg.gaussian_registration.enabled = False
     if args.no_fine:
@@ -160,7 +163,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.rrd:
         cfg.fine.record_renders = True
     init = read_transform(args.init) if args.init else None
-    if args.coarse == "none" and init is None:
+    if cfg.coarse == "none" and init is None:
         raise GegsError("--coarse none runs only the fine stage and needs a start pose: add --init FILE")
 
     batch = len(args.inputs) > 2 or (len(args.inputs) == 2 and all(_is_pair_file(Path(p)) for p in args.inputs))
@@ -333,14 +336,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="superpoint matcher: the learned GeGS-PCR network or the training-free FPFH+color one "
                         "(default: the config's, see gegs.config)")
     s.add_argument("--weights", metavar="CKPT", help="learned matcher: a checkpoint from gegs train (default: the shipped one)")
-    s.add_argument("--coarse", choices=["lgr", "ransac", "none"], default="lgr",
+    s.add_argument("--coarse", choices=["lgr", "ransac", "none"], default=None,
                    help="robust estimator, or 'none' to skip the coarse stage (needs --init)")
     s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")
     s.add_argument("--no-fine", action="store_true", help="coarse stage only")
     s.add_argument("--photo", action="store_true", help="always use the photometric term (eq. 10) in the fine stage (default: when geometry is degenerate)")
     s.add_argument("--init", metavar="FILE", help="4x4 start pose (text); with --coarse none the fine stage starts there")
     s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
-    s.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    s.add_argument("--device", default=None, help="torch device (cpu, cuda, cuda:1, ...; default: the config's, cpu)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--rrd", metavar="OUT", help="write a rerun recording of the run")
     s.set_defaults(func=cmd_register)

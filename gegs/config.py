@@ -36,7 +36,6 @@ class PreprocessConfig:
 
     voxel: float = _f(0.025, range=(0.005, 1.0), doc="dense level: grid-subsampling voxel (m); 3DMatch uses 2.5 cm")
     max_points: int = _f(100_000, range=(100, 5_000_000), doc="random cap after subsampling (deterministic seed)")
-    normal_knn: int = _f(30, range=(5, 100), doc="neighbours for normal estimation")
 
 
 @dataclass
@@ -49,7 +48,6 @@ class SuperpointConfig:
     lambda_mode: str = _f("relative", choices=("relative", "absolute"),
                           doc="eq. 4 reading: lambda times the patch's mean variance (default) or in m^2 as printed")
     min_scale: float = _f(1e-3, range=(1e-6, 0.1), doc="floor on Gaussian std-devs (m) so flat patches stay invertible")
-    color_space: str = _f("hsv", choices=("rgb", "hsv", "lab"), doc="Sec. 3.1: HSV indoors, LAB outdoors")
 
 
 @dataclass

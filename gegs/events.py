@@ -99,7 +99,7 @@ class Attention(Event):
     """Top-k attention (or, for the training-free matcher, descriptor similarity) of query superpoints."""
 
     layer: int
-    kind: str  # "self" | "cross" | "descriptor"
+    kind: str  # "self" | "cross" (the network's layers) | "match" (its superpoint match scores) | "descriptor"
     side: str  # side of the queries
     query_idx: np.ndarray  # (Q,)
     key_idx: np.ndarray  # (Q, k) indices into the key side's superpoints
@@ -162,7 +162,8 @@ class Failed(Event):
     """The run could not complete: bad input or a bug. Not for 'registered but unsure' (see Finished)."""
 
     error: str
-    kind: str = "error"  # "input" | "config" | "cancelled" | "internal" | "interrupted" (a server stop; app.jobs)
+    kind: str = "error"  # the pipeline's: "input" (bad data or config) | "cancelled" | "internal" (a bug);
+    #                      app.jobs adds "interrupted" (the server stopped mid-run)
     stage: str = "done"
 
 

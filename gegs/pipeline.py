@@ -241,7 +241,7 @@ class Pipeline:
     def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, lap, t: float):
         """One matcher's correspondences and the estimator's pose on them: (matches, estimate, inlier
         patch pairs, lap time)."""
-        m = matcher(src, tgt)[0]
+        m = matcher(src, tgt)
         t = lap("matching", t)
         est = self._estimate(m, verify)
         t = lap("estimator", t)

@@ -81,6 +81,20 @@ def test_register_coarse_none_needs_init_and_uses_it(shared_data, tmp_path):
     assert_one_line_error(run("register", pair, "--coarse", "none", "--init", bad), "bad_init.txt", "16")
 
 
+def test_config_file_is_not_overridden_by_flags_the_user_did_not_type(shared_data, tmp_path):
+    """``--config`` choosing RANSAC and the training-free matcher holds unless a flag says otherwise."""
+    pair = shared_data / "pairs/icl_lr1_f0000_f0004_clean.npz"
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"coarse": "ransac", "matcher": "fpfh", "fine": {"enabled": False}}))
+    out = tmp_path / "r.json"
+    p = run("register", pair, "--config", cfg, "--json", out, "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(out.read_text())["method"] == "ransac"
+    p = run("register", pair, "--config", cfg, "--coarse", "lgr", "--json", out, "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(out.read_text())["method"] == "lgr"  # a typed flag wins
+
+
 def test_register_reports_failure_on_unrelated_clouds(shared_data, tmp_path):
     a = np.load(shared_data / "pairs/7scenes_redkitchen_f0008_f0018.npz")
     b = np.load(shared_data / "pairs/icl_lr1_f0000_f0004_clean.npz")

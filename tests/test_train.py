@@ -78,8 +78,8 @@ def test_train_reads_the_3dmatch_layout(tmp_path, shared_data):
 def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
     from gegs.config import RegistrationConfig
     from gegs.data.pairs import load_pair
-    from gegs.pipeline import Pipeline
     from gegs.model.checkpoint import SHIPPED, load
+    from gegs.pipeline import Pipeline
 
     assert SHIPPED.is_file() and SHIPPED.stat().st_size < 25e6
     ck = load(SHIPPED)

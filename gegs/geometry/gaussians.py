@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gegs.geometry.color import convert
 from gegs.geometry.subsample import Partition
 
 
@@ -32,8 +31,8 @@ class GaussianSet:
 
     Attributes:
         means (K, 3); covariances (K, 3, 3); quats (K, 4) wxyz; log_scales (K, 3) log variances;
-        normals (K, 3); opacity (K,); rgb (K, 3) in [0, 1]; color_feat (K, 3) in the configured color
-        space; counts (K,) points per patch.
+        normals (K, 3); opacity (K,); rgb (K, 3) in [0, 1]; counts (K,) points per patch. (The
+        network's color vector of a Gaussian is made from ``rgb`` by ``gegs.model.inputs.color_vector``.)
     """
 
     means: np.ndarray
@@ -43,7 +42,6 @@ class GaussianSet:
     normals: np.ndarray
     opacity: np.ndarray
     rgb: np.ndarray
-    color_feat: np.ndarray
     counts: np.ndarray
 
     def __len__(self) -> int:
@@ -95,7 +93,6 @@ def fit_gaussians(
     normal_lambda: float = 0.05,
     lambda_mode: str = "relative",
     min_scale: float = 1e-3,
-    color_space: str = "hsv",
 ) -> GaussianSet:
     """Fit one Gaussian per superpoint patch (eq. 4), vectorized over patches.
 
@@ -130,6 +127,5 @@ def fit_gaussians(
         normals=normals.astype(np.float32),
         opacity=(1.0 - np.exp(-counts / 8.0)).astype(np.float32),
         rgb=np.clip(rgb, 0, 1).astype(np.float32),
-        color_feat=convert(np.clip(rgb, 0, 1), color_space),
         counts=counts,
     )

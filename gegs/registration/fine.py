@@ -11,7 +11,7 @@ Levenberg-Marquardt on the 6 parameters.
 Which Gaussians each term uses:
 
 - ``L_geo``: point-to-plane distances on mutual nearest neighbours between the *dense* points
-  (grid-subsampled per level; the last level at ``levels[-1]``, 1 cm by default), normals of the
+  (grid-subsampled per level; the last level at ``levels[-1]``, 2 cm by default: 1 cm is the polish's), normals of the
   target. This is what makes the result precise.
 - ``L_photo``: the first level renders the coarse stage's *superpoint* Gaussians (eq. 4), the others a
   *dense* set, one flat Gaussian per point of the level (std ``0.6 v`` in-plane, ``0.1 v`` along the
@@ -108,22 +108,23 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
             sx = sx[np.random.default_rng(k).choice(len(sx), s.max_geo_points, replace=False)]
         tn = estimate_normals(tx, 2.5 * v)
         rv = max(v, s.render_voxel_min)
-        gs = gt = None
+        g_src = g_tgt = None
         sigma = 0.6 * rv
         if photo is None:
             photo = s.photometric == "on"
         wants_photo = photo and s.lambda_p > 0 and not (s.photo_levels == "all_but_last" and k == n - 1) \
             and not (s.photo_levels == "first" and k > 0)
         if wants_photo and k == 0 and s.superpoints_first and superpoints is not None:
-            gs, gt = _as_render_set(superpoints[0]), _as_render_set(superpoints[1])
+            g_src, g_tgt = _as_render_set(superpoints[0]), _as_render_set(superpoints[1])
             sigma = float(np.sqrt(np.median(np.exp(superpoints[1].log_scales[:, 1:]))))
         elif wants_photo:
             rsx, rsc, _ = grid_subsample(src_xyz, src_rgb, rv)
             rtx, rtc, _ = (tx, tc, None) if rv == v else grid_subsample(tgt_xyz, tgt_rgb, rv)
             rtn = tn if rv == v else estimate_normals(rtx, 2.5 * rv)
-            gs = point_gaussians(rsx, rsc, estimate_normals(rsx, 2.5 * rv), rv)
-            gt = point_gaussians(rtx, rtc, rtn, rv)
-        levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), gs, gt, sigma))
+            g_src = point_gaussians(rsx, rsc, estimate_normals(rsx, 2.5 * rv), rv)
+            g_tgt = point_gaussians(rtx, rtc, rtn, rv)
+        levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), g_src, g_tgt,
+                            sigma))
     return levels
 
 

@@ -1,26 +1,16 @@
 """``--matcher learned``: the GeGS-PCR network (``gegs.model``) as a drop-in for the training-free
-matcher. It returns the same :class:`~gegs.registration.matching.Matches` (indices into its point
-level, which :class:`LearnedCloud` carries) plus the attention maps of every self/cross layer for the
-debugger. The weights come from the checkpoint shipped in the package unless ``model.weights`` names
+matcher (the :class:`~gegs.registration.matching.Matcher` contract): it returns the same
+:class:`~gegs.registration.matching.Matches` (positions of its point level) plus the attention maps of
+every self/cross layer for the debugger. The weights come from the checkpoint shipped in the package unless ``model.weights`` names
 another; the network's own config travels in the checkpoint.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from gegs.registration.matching import Matches
-
-
-@dataclass
-class LearnedCloud:
-    """The point level the learned matches index: xyz (N, 3), rgb (N, 3)."""
-
-    xyz: np.ndarray
-    rgb: np.ndarray
 
 
 class LearnedMatcher:
@@ -40,7 +30,7 @@ class LearnedMatcher:
         self.sp_voxel = sp_voxel
         self.device = device
 
-    def __call__(self, src, tgt) -> tuple[Matches, LearnedCloud, LearnedCloud]:
+    def __call__(self, src, tgt) -> Matches:
         from gegs.model.inputs import prepare_side
 
         m = self.mcfg
@@ -66,4 +56,4 @@ class LearnedMatcher:
             attention=[(a.layer, a.kind, a.side, npy(a.key_idx).astype(np.int64), npy(a.weights).astype(np.float32))
                        for a in out.attention],
         )
-        return matches, LearnedCloud(fs.points, fs.rgb), LearnedCloud(ft.points, ft.rgb)
+        return matches

@@ -10,11 +10,12 @@ fine matching does. The learned matcher produces the same :class:`Matches`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from gegs.geometry.subsample import partition
 from gegs.geometry.features import DescribedCloud
+from gegs.geometry.subsample import partition
 
 
 @dataclass
@@ -144,6 +145,16 @@ def mutual_nn_matches(src: DescribedCloud, tgt: DescribedCloud, chunk: int = 409
     return i, j, np.einsum("nd,nd->n", a[i], b[j])
 
 
+class Matcher(Protocol):
+    """What the pipeline's matching stage is: built once from its config block, then called per pair.
+    ``src``, ``tgt``: :class:`gegs.registration.superpoints.SuperpointCloud`; the result carries the
+    matched positions (``src_xyz``, ``tgt_xyz``), so no caller needs the matcher's own point level."""
+
+    name: str
+
+    def __call__(self, src, tgt) -> Matches: ...
+
+
 class FPFHMatcher:
     """``--matcher fpfh``: FPFH + color descriptors at ``cfg.voxel``, aggregated to superpoints."""
 
@@ -152,9 +163,13 @@ class FPFHMatcher:
     def __init__(self, cfg) -> None:  # cfg: gegs.config.FPFHMatcherConfig
         self.cfg = cfg
 
-    def __call__(self, src, tgt) -> tuple[Matches, DescribedCloud, DescribedCloud]:
-        """src, tgt: :class:`gegs.registration.superpoints.SuperpointCloud` -> matches and the
-        descriptor-level clouds the match indices refer to."""
+    def __call__(self, src, tgt) -> Matches:
+        """src, tgt: :class:`gegs.registration.superpoints.SuperpointCloud` -> matches (:meth:`match`
+        also returns the descriptor-level clouds their indices refer to)."""
+        return self.match(src, tgt)[0]
+
+    def match(self, src, tgt) -> tuple[Matches, DescribedCloud, DescribedCloud]:
+        """Matches and the descriptor-level clouds the match indices refer to."""
         from gegs.geometry.features import describe
 
         c = self.cfg

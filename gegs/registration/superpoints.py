@@ -32,15 +32,15 @@ class SuperpointCloud:
     gaussians: GaussianSet
 
 
-def build_superpoints(cloud: PointCloud, pre: PreprocessConfig, sp: SuperpointConfig, seed: int = 0) -> SuperpointCloud:
-    """Dense level (grid subsample at ``pre.voxel``, capped at ``pre.max_points``), superpoints
-    (grid subsample at ``sp.voxel``), patches and their Gaussians."""
+def build_superpoints(cloud: PointCloud, pre: PreprocessConfig, sp: SuperpointConfig) -> SuperpointCloud:
+    """Dense level (grid subsample at ``pre.voxel``, capped at ``pre.max_points`` by a fixed-seed random
+    subset), superpoints (grid subsample at ``sp.voxel``), patches and their Gaussians."""
     xyz, rgb, _ = grid_subsample(cloud.xyz, cloud.colors_or_grey(), pre.voxel)
     if len(xyz) > pre.max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(xyz), pre.max_points, replace=False))
+        keep = np.sort(np.random.default_rng(0).choice(len(xyz), pre.max_points, replace=False))
         xyz, rgb = xyz[keep], rgb[keep]
     sp_xyz, _, _ = grid_subsample(xyz, None, sp.voxel)
     part = partition(xyz, sp_xyz, sp.patch_size)
     g = fit_gaussians(xyz, rgb, part, normal_lambda=sp.normal_lambda, lambda_mode=sp.lambda_mode,
-                      min_scale=sp.min_scale, color_space=sp.color_space)
+                      min_scale=sp.min_scale)
     return SuperpointCloud(xyz, rgb, cloud.has_color, g.means.copy(), part, g)

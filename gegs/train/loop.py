@@ -33,10 +33,10 @@ import numpy as np
 import torch
 
 from gegs.config import RegistrationConfig, TrainConfig
+from gegs.model import checkpoint
 from gegs.model.gegs_pcr import GeGSPCR, build_model
 from gegs.model.lora import enable_lora
 from gegs.model.losses import circle_loss, point_labels, point_loss
-from gegs.model import checkpoint
 from gegs.train.samples import TrainSample, make_sample
 from gegs.train.sources import ScanSet
 
