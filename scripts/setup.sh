@@ -50,5 +50,8 @@ if [ "$DEV" = 1 ]; then
 else
   "${PIP[@]}" install -e .
 fi
+# Compile the Numba kernels into their on-disk cache now (minutes on a fresh clone), not in the first job.
+echo "setup: compiling the renderer's kernels (once)"
+"$VENV/bin/python" -m gegs.warmup
 touch "$stamp"
 echo "setup: ready ($VENV)"
