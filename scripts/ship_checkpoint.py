@@ -1,6 +1,6 @@
 """Pick the best validated checkpoint among training runs and export it as the shipped weights.
 
-    python scripts/ship_checkpoint.py runs/generalize [runs/other ...]
+    python scripts/ship_checkpoint.py runs/generalize [runs/other ...] [--dry-run]
 
 "Best": the highest validation registration recall, then inlier ratio, with every candidate *and the
 checkpoint shipped now* validated again here on the same pairs: the first run's validation split
@@ -18,7 +18,7 @@ from pathlib import Path
 from gegs.model import checkpoint
 
 
-def main(runs: list[str]) -> int:
+def main(runs: list[str], dry_run: bool = False) -> int:
     from gegs.config import RegistrationConfig, TrainConfig
     from gegs.train.loop import load_sources, val_subset, validate
 
@@ -44,10 +44,14 @@ def main(runs: list[str]) -> int:
     if checkpoint.SHIPPED.is_file() and score(checkpoint.SHIPPED) >= best_score:
         print("the shipped checkpoint is at least as good on these pairs; not replaced")
         return 0
+    if dry_run:
+        print(f"would ship {best} (--dry-run: nothing written)")
+        return 0
     checkpoint.export(best, checkpoint.SHIPPED)
     print(f"shipped {best} -> {checkpoint.SHIPPED} ({checkpoint.SHIPPED.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    args = sys.argv[1:]
+    sys.exit(main([a for a in args if a != "--dry-run"], dry_run="--dry-run" in args))

@@ -41,6 +41,10 @@ from gegs.train.samples import TrainSample, make_sample
 from gegs.train.sources import ScanSet
 
 
+# What a run started before a TrainConfig field existed used (see gegs.model.checkpoint.LEGACY).
+TRAIN_LEGACY = {"real_variants": 1, "synthetic_sensor": False, "val_synthetic": 0}
+
+
 @dataclass
 class LossRecord:
     total: float
@@ -350,7 +354,13 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
             if k not in ("iterations", "max_minutes", "val_minutes", "checkpoint_minutes"):
                 raise ValueError(f"--resume: {k} cannot change in a resumed run")
             stored[k] = v
-        cfg = TrainConfig.from_dict(stored)  # the run's own config wins on resume
+        # the run's own config wins on resume; fields it predates take the values it ran with
+        from gegs.model.checkpoint import LEGACY
+
+        stored = {**{k: v for k, v in TRAIN_LEGACY.items() if k not in stored}, **stored}
+        stored["model"] = {**{k: v for k, v in LEGACY.items() if k not in stored.get("model", {})},
+                           **stored.get("model", {})}
+        cfg = TrainConfig.from_dict(stored)
         reg.model = cfg.model
 
     net = build_model(cfg.model)
