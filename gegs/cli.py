@@ -308,6 +308,21 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------- main
+def cmd_warmup(args: argparse.Namespace) -> int:
+    """Run one tiny registration through every compiled path (the rasterizer forward and backward, the
+    photometric normal equations, the learned matcher) so Numba writes its on-disk cache now: a fresh
+    clone's first job otherwise spends minutes compiling (``scripts/setup.sh`` runs this)."""
+    from gegs.config import RegistrationConfig
+    from gegs.data.synthetic import make_pair
+    from gegs.pipeline import Pipeline
+
+    t0 = time.perf_counter()
+    pair = make_pair(overlap=0.7, seed=0, width=96, height=72, voxel=0.03)
+    Pipeline(RegistrationConfig.from_dict({"fine": {"photometric": "on", "polish": "none"}})).run(pair)
+    print(f"gegs: kernels compiled and cached ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from gegs.bench.methods import DEFAULT_METHODS as BENCH_METHODS  # light: numpy and gegs.types
 
@@ -318,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("file")
     s.add_argument("--json", action="store_true", help="print JSON")
     s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("warmup", help="compile the renderer's kernels into their cache (set-up runs this once)")
+    s.set_defaults(func=cmd_warmup)
 
     s = sub.add_parser("synth", help="generate a synthetic colored scan pair (npz)")
     s.add_argument("--overlap", type=float, default=0.5, help="3DMatch-convention overlap, 0.1-0.9")

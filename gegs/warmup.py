@@ -35,21 +35,3 @@ def warm_up(fine: bool, device: str = "cpu") -> float:
         (out.rgb.sum() + out.depth.sum()).backward()
     return time.perf_counter() - t0
 
-
-def compile_kernels() -> float:
-    """Run one tiny registration through every compiled path (the rasterizer forward and backward, the
-    photometric normal equations, the learned matcher) so Numba writes its on-disk cache now: a fresh
-    clone's first job otherwise spends minutes compiling (``scripts/setup.sh`` calls this). Seconds."""
-    t0 = time.perf_counter()
-    from gegs.config import RegistrationConfig
-    from gegs.data.synthetic import make_pair
-    from gegs.pipeline import Pipeline
-
-    pair = make_pair(overlap=0.7, seed=0, width=96, height=72, voxel=0.03)
-    cfg = RegistrationConfig.from_dict({"fine": {"photometric": "on", "polish": "none"}})
-    Pipeline(cfg).run(pair)
-    return time.perf_counter() - t0
-
-
-if __name__ == "__main__":
-    print(f"gegs: kernels compiled and cached ({compile_kernels():.0f} s)")

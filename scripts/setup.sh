@@ -52,6 +52,6 @@ else
 fi
 # Compile the Numba kernels into their on-disk cache now (minutes on a fresh clone), not in the first job.
 echo "setup: compiling the renderer's kernels (once)"
-"$VENV/bin/python" -m gegs.warmup
+"$VENV/bin/gegs" warmup
 touch "$stamp"
 echo "setup: ready ($VENV)"

@@ -40,7 +40,6 @@ from gegs.model.losses import circle_loss, point_labels, point_loss
 from gegs.train.samples import TrainSample, make_sample
 from gegs.train.sources import ScanSet
 
-
 # What a run started before a TrainConfig field existed used (see gegs.model.checkpoint.LEGACY).
 TRAIN_LEGACY = {"real_variants": 1, "synthetic_sensor": False, "val_synthetic": 0}
 

@@ -91,8 +91,8 @@ class SynthConfig:
         dark_dropout: missing returns on dark surfaces, in [0, 1]: lost with probability
             ``dark_dropout * clip((0.15 - luminance) / 0.15, 0, 1)`` (0 = off).
         depth_quantization: disparity quantization of a structured-light sensor, in [0, 0.01]
-            (1/m): measured depth is rounded to steps of ``depth_quantization * z^2`` (Kinect v1:
-            ~0.0028; 0 = off).
+            (1/m): 1/z is rounded to multiples of it, so depth comes in steps of about
+            ``depth_quantization * z^2`` (Kinect v1: ~0.0028; 0 = off).
         white_balance: strength in [0, 1] of a per-channel white-balance change of the *source*
             scan (gains within about [0.85, 1.18]), on top of the target's exposure change (0 = off).
     """

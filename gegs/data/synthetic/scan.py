@@ -68,9 +68,10 @@ def scan(
         z_meas = z_true + sigma * rng.standard_normal(n_pix)
     else:
         z_meas = z_true
-    if config.depth_quantization > 0:  # structured light: disparity steps, i.e. depth steps ~ z^2
-        step = np.maximum(config.depth_quantization * z_meas**2, 1e-6)
-        z_meas = np.round(z_meas / step) * step
+    if config.depth_quantization > 0:  # structured light measures disparity (1/z) in steps: depth steps ~ q z^2
+        q = config.depth_quantization
+        disp = np.round(1.0 / np.maximum(z_meas, 1e-6) / q) * q
+        z_meas = np.where(disp > 0, 1.0 / np.maximum(disp, 1e-12), np.inf)
     keep = finite & (z_meas > config.min_depth) & (z_meas < config.max_depth)
     dropout = config.grazing_dropout > 0 or config.dark_dropout > 0
     if dropout:  # drawn after the noises above, so a scan without dropout is unchanged
