@@ -215,8 +215,8 @@ class ModelConfig:
                            "'log1p_relu': lambda_g*log(1+relu(E W)) per head, one scalar per pair and head (the "
                            "printed log(1+E) is undefined for E <= -1); 'linear': lambda_g*E W")
     embedding_table: int = _f(8192, range=(0, 65536),
-                              doc="eq. 19/22-24 PE(x) W looked up in a table of this many samples of x (the "
-                                  "nearest; the N x N sin/cos were ~80% of the network's time: "
+                              doc="eq. 19/22-24 PE(x) W looked up in a table of this many samples of x (linearly "
+                                  "interpolated; the N x N sin/cos were ~80% of the network's time: "
                                   "embedding.tabulated); 0 = exact sinusoids")
     hue_encoding: str = _f("circular", choices=("circular", "scalar"),
                            doc="HSV color vector: (s cos 2 pi h, s sin 2 pi h, s, v) (hue is an angle) or the "

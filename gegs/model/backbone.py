@@ -87,10 +87,12 @@ class LiteBackbone(nn.Module):
     def encode_color(self, c: torch.Tensor) -> torch.Tensor:
         return self.color(c) if self.color is not None else c
 
-    def local_geometry(self, s: SideInputs, idx: torch.Tensor, sp: torch.Tensor) -> torch.Tensor:
-        """Geometry of points ``idx`` (any shape) relative to superpoints ``sp`` (same shape)."""
+    def local_geometry(self, s: SideInputs, idx: torch.Tensor, sp: torch.Tensor,
+                       n_mu: torch.Tensor | None = None) -> torch.Tensor:
+        """Geometry of points ``idx`` (any shape) relative to superpoints ``sp`` (same shape); ``n_mu``:
+        :func:`superpoint_normals` of ``s`` when the caller has them."""
         if self.point_geometry == "ppf":
-            n_mu = superpoint_normals(s.sp_cov)
+            n_mu = superpoint_normals(s.sp_cov) if n_mu is None else n_mu
             return point_pair_features(s.points[idx], s.normals[idx], s.sp_xyz[sp], n_mu[sp], s.voxel)
         return (s.points[idx] - s.sp_xyz[sp]).norm(dim=-1, keepdim=True) / s.voxel
 
@@ -103,8 +105,9 @@ class LiteBackbone(nn.Module):
         idx = s.patches.clamp(min=0)
         K, P = idx.shape
         with torch.no_grad():
-            rel = self.local_geometry(s, idx, torch.arange(K, device=idx.device)[:, None].expand(K, P))
-            own = self.local_geometry(s, torch.arange(len(s.points), device=idx.device), s.assign)
+            n_mu = superpoint_normals(s.sp_cov) if self.point_geometry == "ppf" else None
+            rel = self.local_geometry(s, idx, torch.arange(K, device=idx.device)[:, None].expand(K, P), n_mu)
+            own = self.local_geometry(s, torch.arange(len(s.points), device=idx.device), s.assign, n_mu)
         h = self.patch(torch.cat([f[idx], rel], -1))  # (K, P, dim)
         sp = masked_max(h, s.mask)
         last = self.encode_color(sp_color) if self.last_color == "encoded" and self.color is not None else sp_color

@@ -165,14 +165,14 @@ def _frame_job(args):
 
     seq = RGBDSequence.detect(folder)
     reg = RegistrationConfig.from_dict(reg_dict)
+    from gegs.geometry.neighbors import voxel_downsample
+
     cloud = frame_cloud(seq, i, voxel=None)  # every pixel: a re-capture is voxelized anew
-    base = frame_cloud(seq, i, voxel=0.01)
+    base = PointCloud(*voxel_downsample(cloud.xyz, cloud.rgb, 0.01), cloud.name)  # = frame_cloud(voxel=0.01)
     out = [(scan_features(base, reg), np.eye(4))]
     rng = np.random.default_rng([int(i), 31])
     for _ in range(1, variants):
         c, A = recapture(cloud, rng)
-        from gegs.geometry.neighbors import voxel_downsample
-
         xyz, rgb = voxel_downsample(c.xyz, c.rgb, 0.01)
         out.append((scan_features(PointCloud(xyz, rgb, c.name), reg), A))
     return out
