@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from gegs import metrics
-from gegs.config import RegistrationConfig
+from gegs.config import RegistrationConfig, merge_overrides
 from gegs.data import shared_data_dir
 from gegs.events import Correspondences
 from gegs.pipeline import Pipeline
@@ -59,12 +59,39 @@ def report_pairs(root: Path, stride: int = 3):
                           frames=list(range(450, 500)), stride=stride)
 
 
-def synthetic_pairs(n: int):
+def select_pairs(root: Path, stride: int = 3):
+    """The checkpoint- and threshold-selection split: 7-Scenes frames 400..449 (never reported)."""
+    yield from rgbd_pairs(root / "7scenes_redkitchen" / "seq_0_499",
+                          lambda o: "7S select >=30%" if o >= 0.3 else "7S select 10-30%",
+                          frames=list(range(400, 450)), stride=stride)
+
+
+def synthetic_pairs(n: int, first_seed: int = 9000, label: str = "synth"):
     from gegs.data.synthetic import make_pair
 
     for ov in (0.15, 0.4):
         for k in range(n):
-            yield f"synth {ov:.2f}", make_pair(overlap=ov, seed=9000 + k)
+            yield f"{label} {ov:.2f}", make_pair(overlap=ov, seed=first_seed + k)
+
+
+def parse_variant(spec: str) -> tuple[str, dict]:
+    """``NAME=MATCHER[,dotted.key=value...]`` -> (name, config overrides); values are JSON or strings.
+    E.g. ``gen=learned,model.weights=runs/generalize/best.pt,model.point_threshold=0.2``."""
+    name, _, rest = spec.partition("=")
+    parts = rest.split(",")
+    over: dict = {"matcher": parts[0]}
+    for kv in parts[1:]:
+        k, _, v = kv.partition("=")
+        try:
+            val = json.loads(v)
+        except json.JSONDecodeError:
+            val = v
+        d = over
+        keys = k.split(".")
+        for key in keys[:-1]:
+            d = d.setdefault(key, {})
+        d[keys[-1]] = val
+    return name, over
 
 
 def unseen_pairs(root: Path, max_icl: int = 60):
@@ -126,38 +153,41 @@ def summarize(rows: list[dict]) -> list[dict]:
             out.append({"bin": b, "method": m, "n": len(rs), "IR": float(a("ir").mean()),
                         "FMR": float((a("ir") >= metrics.FMR_THRESHOLD).mean()), "RR": float(a("ok").mean()),
                         "med_RRE_deg": float(np.median(a("rre"))), "med_RTE_cm": float(np.median(a("rte")) * 100),
-                        "PIR": float(np.nanmean(a("pir"))), "model_s": float(np.median(a("model_s")))})
+                        "PIR": float(np.nanmean(a("pir"))), "model_s": float(np.median(a("model_s"))),
+                        "matches": float(np.median(a("n_point_matches")))})
     return out
 
 
 def table(summary: list[dict]) -> str:
-    lines = ["| bin | method | n | IR | FMR | RR | med RRE (deg) | med RTE (cm) | PIR | matching s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| bin | method | n | IR | FMR | RR | med RRE (deg) | med RTE (cm) | PIR | matches | matching s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         pir = "-" if np.isnan(s["PIR"]) else f"{s['PIR']:.1%}"
         lines.append(f"| {s['bin']} | {s['method']} | {s['n']} | {s['IR']:.1%} | {s['FMR']:.1%} | {s['RR']:.1%} | "
-                     f"{s['med_RRE_deg']:.2f} | {s['med_RTE_cm']:.1f} | {pir} | {s['model_s']:.3f} |")
+                     f"{s['med_RRE_deg']:.2f} | {s['med_RTE_cm']:.1f} | {pir} | {s['matches']:.0f} | {s['model_s']:.3f} |")
     return "\n".join(lines)
 
 
 def time_ratios(rows: list[dict]) -> str:
-    """Per bin: the learned matcher's matching seconds over the training-free matcher's, pair by pair
-    (same pair, same run), as median [min, max], and on the bin's largest pair."""
+    """Per bin and method: its matching seconds over the training-free matcher's, pair by pair (same
+    pair, same run), as median [min, max], and on the bin's largest pair."""
     out = []
+    others = [m for m in dict.fromkeys(r["method"] for r in rows) if m not in ("fpfh", "o3d")]
     for b in dict.fromkeys(r["bin"] for r in rows):
         by = {}
         for r in rows:
             if r["bin"] == b:
                 by.setdefault(r["pair"], {})[r["method"]] = r
-        rs = [(v["learned"]["model_s"] / max(v["fpfh"]["model_s"], 1e-9), v["learned"]["n_points"], k)
-              for k, v in by.items() if "learned" in v and "fpfh" in v]
-        if not rs:
-            continue
-        q = np.array([x[0] for x in rs])
-        big = max(rs, key=lambda x: x[1])
-        out.append(f"{b}: learned / training-free matching time median {np.median(q):.2f}x "
-                   f"[{q.min():.2f}, {q.max():.2f}] over {len(q)} pairs; largest pair ({big[2]}, {big[1]} points) "
-                   f"{big[0]:.2f}x")
+        for m in others:
+            rs = [(v[m]["model_s"] / max(v["fpfh"]["model_s"], 1e-9), v[m]["n_points"], k)
+                  for k, v in by.items() if m in v and "fpfh" in v]
+            if not rs:
+                continue
+            q = np.array([x[0] for x in rs])
+            big = max(rs, key=lambda x: x[1])
+            out.append(f"{b}: {m} / training-free matching time median {np.median(q):.2f}x "
+                       f"[{q.min():.2f}, {q.max():.2f}] over {len(q)} pairs; largest pair ({big[2]}, {big[1]} points) "
+                       f"{big[0]:.2f}x")
     return "\n".join(out)
 
 
@@ -169,6 +199,13 @@ def main() -> int:
     ap.add_argument("--synthetic", type=int, default=10, help="synthetic seeds per overlap")
     ap.add_argument("--stride", type=int, default=3, help="every n-th 7-Scenes report frame (450-499)")
     ap.add_argument("--only", default="", help="comma list of groups: report,unseen,synth")
+    ap.add_argument("--split", choices=("report", "select"), default="report",
+                    help="'select': 7-Scenes 400-449 and synthetic seeds 5000.., where checkpoints and inference "
+                         "thresholds are chosen (no unseen-scene pairs: those are report-only)")
+    ap.add_argument("--variant", action="append", default=[],
+                    help="NAME=MATCHER[,dotted.key=value...] (repeatable) instead of the default fpfh + learned")
+    ap.add_argument("--no-o3d", action="store_true", help="skip the Open3D row")
+    ap.add_argument("--every", type=int, default=0, help="every n-th pair of each real group (--quick: 4)")
     args = ap.parse_args()
     root = shared_data_dir()
     if root is None:
@@ -176,23 +213,25 @@ def main() -> int:
         return 2
     events: list = []
     methods = {}
-    for name, matcher in (("fpfh", "fpfh"), ("learned", "learned")):
-        cfg = RegistrationConfig()
-        cfg.matcher = matcher
-        cfg.matcher_fallback = False  # a row says what that matcher itself did
-        cfg.fine.enabled = False
-        cfg.model.weights = args.weights
+    variants = [parse_variant(v) for v in args.variant] or [
+        ("fpfh", {"matcher": "fpfh"}), ("learned", {"matcher": "learned", "model": {"weights": args.weights}})]
+    for name, over in variants:
+        # a row says what that matcher itself did: no fallback, no fine stage
+        base = {"matcher_fallback": False, "fine": {"enabled": False}}
+        cfg = RegistrationConfig.from_dict(merge_overrides(base, over))
         methods[name] = Pipeline(cfg, observers=[events.append])
     groups = set(args.only.split(",")) if args.only else {"report", "unseen", "synth"}
+    every = args.every or (4 if args.quick else 1)
     sources = []
     if "report" in groups:
-        v = list(report_pairs(root, args.stride))
-        sources += v[::4] if args.quick else v
-    if "unseen" in groups:
+        v = list((select_pairs if args.split == "select" else report_pairs)(root, args.stride))
+        sources += v[::every]
+    if "unseen" in groups and args.split == "report":
         v = list(unseen_pairs(root))
-        sources += v[::4] if args.quick else v
+        sources += v[::every]
     if "synth" in groups:
-        sources += list(synthetic_pairs(3 if args.quick else args.synthetic))
+        first, label = (5000, "synth select") if args.split == "select" else (9000, "synth")
+        sources += list(synthetic_pairs(3 if args.quick else args.synthetic, first, label))
     rows = []
     t0 = time.perf_counter()
     for k, (b, pair) in enumerate(sources):
@@ -200,17 +239,23 @@ def main() -> int:
         for m, pipe in methods.items():
             r = run_one(pipe, pair, events)
             rows.append({"bin": b, "pair": pair.name, "method": m, "n_points": n_points, **r})
-        rows.append({"bin": b, "pair": pair.name, "method": "o3d", "n_points": n_points, **run_o3d(pair)})
+        if not args.no_o3d:
+            rows.append({"bin": b, "pair": pair.name, "method": "o3d", "n_points": n_points, **run_o3d(pair)})
         if k % 10 == 0:
             print(f"{k + 1}/{len(sources)} pairs, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+            save(args.json, rows)  # a long run interrupted keeps what it measured
     summary = summarize(rows)
     print(table(summary))
     print()
     print(time_ratios(rows))
     print(f"\n{len(sources)} pairs, {time.perf_counter() - t0:.0f} s wall", file=sys.stderr)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"rows": rows, "summary": summary}, indent=1))
+    save(args.json, rows)
     return 0
+
+
+def save(path: str, rows: list[dict]) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps({"rows": rows, "summary": summarize(rows)}, indent=1))
 
 
 if __name__ == "__main__":

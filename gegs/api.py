@@ -9,7 +9,7 @@
 - a :class:`gegs.PointCloud`;
 - a path any reader accepts (``.ply .pcd .npy .npz .xyzrgb .txt .pth``, :func:`gegs.io.read_cloud`).
 
-The result is the pipeline's :class:`~gegs.pipeline.RegistrationResult` plus Open3D's names:
+The result is the pipeline's one :class:`~gegs.pipeline.RegistrationResult`, which carries Open3D's names:
 ``transformation`` (the same array as ``transform``), ``fitness`` and ``inlier_rmse``, computed as
 ``open3d.pipelines.registration.evaluate_registration`` defines them, on the clouds as passed, at
 ``max_correspondence_distance`` (default twice ``config.preprocess.voxel``: 5 cm with the defaults).
@@ -22,12 +22,9 @@ config, matcher or device raises :class:`~gegs.errors.ConfigError`.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import math
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,33 +36,15 @@ from gegs.errors import ConfigError, InputError
 from gegs.events import Observer
 from gegs.types import Pair, PointCloud, cloud_from_arrays, open3d_arrays
 
-DISTANCE_VOXELS = 2.0
+DISTANCE_VOXELS = _pipeline.FITNESS_VOXELS
 """Default ``max_correspondence_distance`` of ``fitness``/``inlier_rmse``, in ``config.preprocess.voxel``."""
 
 _KINDS = ("an Open3D PointCloud, an (N, 3) or (N, 6) numpy array or torch tensor, a gegs.PointCloud or a "
           "path to a cloud file")
 
 
-@dataclass
-class RegistrationResult(_pipeline.RegistrationResult):
-    """:class:`gegs.pipeline.RegistrationResult` with Open3D's fields beside it.
-
-    Attributes (beside ``transform``, ``coarse_transform``, ``success``, ``reason``, ``timings``,
-    ``iterations``, ``metrics``, ``details``, ...):
-        fitness: fraction of source points with a target point within ``max_correspondence_distance``
-            once moved by ``transform`` (Open3D's definition; 0 with no source points).
-        inlier_rmse: RMS distance (m) over those correspondences (0 when there are none).
-        max_correspondence_distance: the distance (m) both were computed at.
-    """
-
-    fitness: float = 0.0
-    inlier_rmse: float = 0.0
-    max_correspondence_distance: float = 0.0
-
-    @property
-    def transformation(self) -> np.ndarray:
-        """Open3D's name for :attr:`transform` (4x4 float64, maps source into target's frame)."""
-        return self.transform
+RegistrationResult = _pipeline.RegistrationResult
+"""The pipeline's one result type (Open3D's ``transformation``, ``fitness``, ``inlier_rmse`` included)."""
 
 
 def evaluate_registration(source: Any, target: Any, max_correspondence_distance: float,
@@ -79,7 +58,9 @@ def evaluate_registration(source: Any, target: Any, max_correspondence_distance:
     """
     d = _distance(max_correspondence_distance)
     T = _transform(transformation, "transformation")
-    return _fitness(_points(source, "source"), _points(target, "target"), T, d)
+    from gegs.metrics import fitness
+
+    return fitness(_points(source, "source"), _points(target, "target"), T, d)
 
 
 def as_cloud(obj: Any, argument: str, *, min_points: int | None = None) -> PointCloud:
@@ -167,42 +148,14 @@ def _distance(d: Any, config: RegistrationConfig | None = None) -> float:
     return float(d)
 
 
-def _fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, d: float) -> tuple[float, float]:
-    """Open3D's evaluate_registration: nearest target within ``d`` of each moved source point."""
-    if len(src) == 0 or len(tgt) == 0:
-        return 0.0, 0.0
-    from scipy.spatial import cKDTree
-
-    from gegs.geometry.se3 import apply
-
-    moved = apply(T, src)
-    dist, _ = cKDTree(tgt).query(moved, k=1, distance_upper_bound=d)
-    hit = dist < d
-    n = int(hit.sum())
-    if n == 0:
-        return 0.0, 0.0
-    return n / len(src), float(np.sqrt(np.mean(dist[hit] ** 2)))
-
-
 def _config(config: Any, *, device: str | None = None, matcher: str | None = None,
             coarse: str | None = None) -> RegistrationConfig:
-    """The run's config: a copy of ``config`` (a RegistrationConfig, a dict as in ``--config``, or None for
-    the defaults) with the keyword overrides applied, validated. The caller's object is never changed."""
-    if config is None:
-        cfg = RegistrationConfig()
-    elif isinstance(config, RegistrationConfig):
-        cfg = copy.deepcopy(config)
-    elif isinstance(config, dict):
-        cfg = RegistrationConfig.from_dict(config)
-    else:
-        raise ConfigError(f"config: expected a gegs.RegistrationConfig, a dict or None, got {type(config).__name__}")
-    if device is not None:
-        cfg.device = device
-    if matcher is not None:
-        cfg.matcher = matcher
-    if coarse is not None:
-        cfg.coarse = coarse
-    return cfg.validate()
+    """The run's config (:func:`gegs.config.resolve`): a copy of ``config`` (a RegistrationConfig, a dict
+    as in ``--config``, or None for the defaults) with the keyword overrides that were given applied,
+    validated. The caller's object is never changed."""
+    from gegs.config import resolve
+
+    return resolve(config, {"device": device, "matcher": matcher, "coarse": coarse})
 
 
 class Pipeline(_pipeline.Pipeline):
@@ -211,7 +164,7 @@ class Pipeline(_pipeline.Pipeline):
     ``transformation``, ``fitness``, ``inlier_rmse``).
 
     ``Pipeline(config=None, observers=())`` as the base class; the ``Finished`` event observers get
-    carries the base class's result (the same values, without Open3D's fields).
+    carries this same result.
     """
 
     def register(self, source: Any, target: Any, *, init: Any = None,
@@ -246,11 +199,8 @@ class Pipeline(_pipeline.Pipeline):
 
     def _enriched(self, pair: Pair, src64: np.ndarray, tgt64: np.ndarray, d: float,
                   **kw: Any) -> RegistrationResult:
-        base = super().run(pair, **kw)
-        fitness, rmse = _fitness(src64, tgt64, np.asarray(base.transform, dtype=np.float64), d)
-        values = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
-        values.update(fitness=fitness, inlier_rmse=rmse, max_correspondence_distance=d)
-        return RegistrationResult(**values)
+        """The base run, with fitness measured on the positions as the caller passed them (float64)."""
+        return super().run(pair, max_correspondence_distance=d, fitness_points=(src64, tgt64), **kw)
 
 
 def register(source: Any, target: Any, *, config: RegistrationConfig | dict | None = None, init: Any = None,

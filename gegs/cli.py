@@ -140,28 +140,17 @@ def _progress_observer(enabled: bool):
 
 
 def cmd_register(args: argparse.Namespace) -> int:
-    from gegs.config import RegistrationConfig
+    from gegs.config import resolve
     from gegs.io import read_transform
     from gegs.pipeline import Pipeline
 
-    cfg = RegistrationConfig.from_dict(json.loads(Path(args.config).read_text()) if args.config else None)
-    if args.matcher:
-        cfg.matcher = args.matcher
-    if args.weights:
-        cfg.model.weights = args.weights
-    # only what the user typed overrides --config (the flags default to None, not to the config's defaults)
-    if args.coarse is not None:
-        cfg.coarse = args.coarse
-    if args.device is not None:
-        cfg.device = args.device
-    if args.no_gaussian:
-        cfg.gaussian_registration.enabled = False
-    if args.no_fine:
-        cfg.fine.enabled = False
-    if args.photo:
-        cfg.fine.photometric = "on"
-    if args.rrd:
-        cfg.fine.record_renders = True
+    # only what the user typed overrides --config (the flags default to None: resolve skips them)
+    cfg = resolve(json.loads(Path(args.config).read_text()) if args.config else None, {
+        "matcher": args.matcher or None, "coarse": args.coarse, "device": args.device,
+        "model": {"weights": args.weights or None},
+        "gaussian_registration": {"enabled": False if args.no_gaussian else None},
+        "fine": {"enabled": False if args.no_fine else None, "photometric": "on" if args.photo else None,
+                 "record_renders": True if args.rrd else None}})
     init = read_transform(args.init) if args.init else None
     if cfg.coarse == "none" and init is None:
         raise GegsError("--coarse none runs only the fine stage and needs a start pose: add --init FILE")

@@ -252,6 +252,12 @@ class ModelConfig:
     superpoint_top_k: int = _f(3, range=(1, 32), doc="candidate target superpoints per source superpoint")
     max_superpoint_matches: int = _f(256, range=(8, 4096), doc="superpoint correspondences kept, best first")
     point_threshold: float = _f(0.05, range=(0.0, 1.0), doc="minimum Sinkhorn assignment probability of a point match")
+    point_matching: str = _f("sinkhorn", choices=("sinkhorn", "descriptor"),
+                             doc="inference: points inside the network's matched patches by its Sinkhorn (the "
+                                 "paper, GeoTransformer) or as mutual nearest neighbours of the training-free "
+                                 "FPFH + color descriptor")
+    global_matches: bool = _f(False, doc="inference: also keep global mutual-NN descriptor matches (group -1), "
+                                         "as the training-free matcher's fpfh.global_matches")
     attention_top_k: int = _f(8, range=(1, 64), doc="attention weights per query kept for the debugger")
     # Table 3 ablations (all on = the full model)
     use_color: bool = _f(True, doc="False = 'w/o color': colors replaced by grey everywhere")
@@ -386,6 +392,37 @@ def merge_overrides(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():
         out[k] = merge_overrides(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def resolve(base: RegistrationConfig | dict | None = None, *overrides: dict | None) -> RegistrationConfig:
+    """The one way a run's config is made (CLI, Python API, app, bench): ``base`` (a config, its dict form
+    as in ``--config``, or None for the defaults), then each override dict on top, nested blocks merged
+    key by key. A ``None`` value in an override means "not given" and leaves the value below it, so a
+    CLI flag the user did not type (argparse default None) cannot override ``--config``. Returns a new
+    validated config; ``base`` is never changed. Raises ``ConfigError`` naming a bad key or value."""
+    if isinstance(base, RegistrationConfig):
+        d = base.to_dict()
+    elif base is None or isinstance(base, dict):
+        d = dict(base or {})
+    else:
+        raise ConfigError(f"config: expected a gegs.RegistrationConfig, a dict or None, got {type(base).__name__}")
+    for over in overrides:
+        if over:
+            d = merge_overrides(d, _given(over))
+    return RegistrationConfig.from_dict(d)
+
+
+def _given(d: dict) -> dict:
+    """``d`` without its None values (at any depth) and without blocks left empty by that."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = _given(v)
+            if v:
+                out[k] = v
+        elif v is not None:
+            out[k] = v
     return out
 
 

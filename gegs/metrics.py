@@ -245,3 +245,19 @@ def summarize(per_pair: Sequence[PoseMetrics]) -> dict:
 def _apply(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     return apply(T, np.asarray(xyz, dtype=np.float64))
+
+
+def fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, distance: float) -> tuple[float, float]:
+    """Open3D's ``evaluate_registration`` (no ground truth): the fraction of source points with a target
+    point within ``distance`` once moved by ``T``, and the RMS distance over those -> (fitness,
+    inlier_rmse); (0, 0) with no source points or no correspondence. Positions as float64."""
+    src = np.asarray(src, dtype=np.float64)
+    tgt = np.asarray(tgt, dtype=np.float64)
+    if len(src) == 0 or len(tgt) == 0:
+        return 0.0, 0.0
+    dist, _ = cKDTree(tgt).query(apply(np.asarray(T, dtype=np.float64), src), k=1, distance_upper_bound=distance)
+    hit = dist < distance
+    n = int(hit.sum())
+    if n == 0:
+        return 0.0, 0.0
+    return n / len(src), float(np.sqrt(np.mean(dist[hit] ** 2)))

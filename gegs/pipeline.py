@@ -42,13 +42,18 @@ from gegs.events import (
     SuperpointGaussians,
 )
 from gegs.geometry.se3 import apply
-from gegs.registration.estimators import Estimate, lgr, ransac
+from gegs.registration.estimators import Estimate, Estimator
 from gegs.registration.fine_records import FineIteration
-from gegs.registration.gaussian_reg import gaussian_registration
+from gegs.registration.gate import SuccessGate, Verdict
+from gegs.registration.gaussian_reg import GaussianRefinement, GaussianRefiner
 from gegs.registration.matching import FPFHMatcher
-from gegs.registration.superpoints import SuperpointCloud, build_superpoints
-from gegs.registration.verify import OverlapVerifier, SurfaceResidual
+from gegs.registration.polish import Polish
+from gegs.registration.superpoints import SuperpointCloud, Superpoints
+from gegs.registration.verify import OverlapVerifier
 from gegs.types import Pair
+
+FITNESS_VOXELS = 2.0
+"""Default ``max_correspondence_distance`` of ``fitness``/``inlier_rmse``, in ``config.preprocess.voxel``."""
 
 
 class Cancelled(GegsError):
@@ -57,7 +62,14 @@ class Cancelled(GegsError):
 
 @dataclass
 class RegistrationResult:
-    """What a run produced. ``transform`` maps src into tgt's frame."""
+    """What a run produced: the one result type of the pipeline, the CLI, the app, the bench and the
+    Python API. ``transform`` maps src into tgt's frame.
+
+    Open3D's names are here too, so code written for ``open3d.pipelines.registration.RegistrationResult``
+    reads it unchanged: ``transformation`` (the same array as ``transform``), ``fitness`` (fraction of
+    source points with a target point within ``max_correspondence_distance`` once moved by
+    ``transform``) and ``inlier_rmse`` (RMS distance over those), as Open3D's ``evaluate_registration``
+    defines them, on the clouds as passed."""
 
     transform: np.ndarray
     coarse_transform: np.ndarray
@@ -70,6 +82,14 @@ class RegistrationResult:
     iterations: list[FineIteration] = field(default_factory=list)  # the fine stage's, in order
     metrics: dict[str, Any] = field(default_factory=dict)
     details: dict[str, Any] = field(default_factory=dict)
+    fitness: float = 0.0
+    inlier_rmse: float = 0.0
+    max_correspondence_distance: float = 0.0
+
+    @property
+    def transformation(self) -> np.ndarray:
+        """Open3D's name for :attr:`transform` (4x4 float64, maps source into target's frame)."""
+        return self.transform
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -107,6 +127,8 @@ def check_config(config: RegistrationConfig) -> RegistrationConfig:
 
 
 def make_matcher(cfg: RegistrationConfig):
+    """Stage 2 of Fig. 2 from its config block: the training-free or the learned matcher (both
+    :class:`~gegs.registration.matching.Matcher`)."""
     if cfg.matcher == "fpfh":
         return FPFHMatcher(cfg.fpfh)
     if cfg.matcher == "learned":
@@ -116,33 +138,68 @@ def make_matcher(cfg: RegistrationConfig):
     raise ConfigError(f"unknown matcher {cfg.matcher!r} (expected fpfh or learned)")
 
 
+@dataclass
+class Coarse:
+    """What stages 1-4 hand on: the pair's superpoint clouds (None when the start pose was given), the
+    matches and estimate that won, the gate's verdict, which matcher produced them, and the pose after
+    the Gaussian registration (``T``; ``gaussian``: what that stage did, None when it did not run)."""
+
+    src: SuperpointCloud | None
+    tgt: SuperpointCloud | None
+    matches: Any
+    estimate: Estimate | None
+    verdict: Verdict
+    matcher: str
+    T: np.ndarray
+    gaussian: GaussianRefinement | None = None
+
+
 class Pipeline:
-    """Runs registrations with one config. Built once (weights, warm-up), then ``run`` as often as
-    needed, from several threads at once: a run's state lives in the run, and observers can be given
-    per run (``run(pair, observers=[...])``) on top of the pipeline's own, so a server keeps one
-    pipeline per config instead of building one per job."""
+    """Runs registrations with one config. Built once: every stage is an object made from its config
+    block here (weights load, kernels warm up), then ``run`` as often as needed, from several threads at
+    once: a run's state lives in the run, and observers can be given per run (``run(pair,
+    observers=[...])``) on top of the pipeline's own, so a server keeps one pipeline per config instead
+    of building one per job."""
 
     def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
-        self.config = check_config(config or RegistrationConfig())
+        self.config = cfg = check_config(config or RegistrationConfig())
         self.emit = Dispatcher(observers)  # the pipeline's own observers (every run); add() more
         from gegs.warmup import warm_up
 
         t0 = time.perf_counter()
-        self.matcher = make_matcher(self.config)  # a learned matcher loads its weights here
-        self.fallback = (FPFHMatcher(self.config.fpfh) if self.config.matcher == "learned"
-                         and self.config.matcher_fallback else None)
-        self._startup = time.perf_counter() - t0 + warm_up(self.config.fine.enabled, self.config.device)
+        self.superpoints = Superpoints(cfg.preprocess, cfg.superpoints)             # 1. eq. 4
+        self.matcher = make_matcher(cfg)                                            # 2. (weights load here)
+        self.fallback = FPFHMatcher(cfg.fpfh) if cfg.matcher == "learned" and cfg.matcher_fallback else None
+        self.estimator = Estimator(cfg.estimator, cfg.coarse)                       # 3. LGR | RANSAC
+        self.gate = SuccessGate(cfg.estimator)
+        self.gaussian = (GaussianRefiner(cfg.gaussian_registration, cfg.superpoints.voxel, cfg.preprocess.voxel)
+                         if cfg.gaussian_registration.enabled else None)            # 4. eq. 6-9
+        self.fine = None
+        if cfg.fine.enabled:                                                        # 5. eq. 10-17
+            from gegs.registration.fine import FineRefiner  # torch and the rasterizer: only when it runs
+
+            self.fine = FineRefiner(dataclasses.replace(cfg.fine, device=cfg.device))
+        self.polish = Polish(cfg.fine)
+        self._startup = time.perf_counter() - t0 + warm_up(cfg.fine.enabled, cfg.device)
         self._startup_lock = threading.Lock()
 
     def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,
-            cancel: threading.Event | None = None, observers: list[Observer] | tuple = ()) -> RegistrationResult:
+            cancel: threading.Event | None = None, observers: list[Observer] | tuple = (),
+            max_correspondence_distance: float | None = None, fitness_points: tuple | None = None
+            ) -> RegistrationResult:
         """Register ``pair.src`` onto ``pair.tgt``. Emits Finished on a result (even an unsuccessful
         one) and Failed (then re-raises) on bad input, cancellation or a bug, to the pipeline's
-        observers and to this run's ``observers``."""
+        observers and to this run's ``observers``.
+
+        ``fitness``/``inlier_rmse`` (Open3D's definitions) are computed at ``max_correspondence_distance``
+        (default :data:`FITNESS_VOXELS` x ``preprocess.voxel``) on ``fitness_points`` (the (src, tgt)
+        positions as the caller holds them; default the pair's)."""
         rid = run_id or uuid.uuid4().hex[:12]
         emit = self.emit if not observers else _Both(self.emit, Dispatcher(observers))
+        run = _Run(rid, emit, cancel)
         try:
-            result = self._run(pair, init, rid, cancel, emit)
+            result = self._run(pair, init, run)
+            self._evaluate(result, pair, max_correspondence_distance, fitness_points)
         except Cancelled as e:
             emit(Failed(run_id=rid, error=str(e) or "cancelled", kind="cancelled"))
             raise
@@ -156,96 +213,93 @@ class Pipeline:
         return result
 
     # -------------------------------------------------------------------------------------------
-    def _run(self, pair: Pair, init, rid: str, cancel, emit) -> RegistrationResult:
-        cfg = self.config
-        timings: dict[str, float] = {}
-        t_start = time.perf_counter()
-
-        def check():
-            if cancel is not None and cancel.is_set():
-                raise Cancelled(getattr(cancel, "reason", None) or "cancelled")
-
-        def lap(name: str, t0: float) -> float:
-            t1 = time.perf_counter()
-            timings[name] = timings.get(name, 0.0) + (t1 - t0)
-            return t1
-
-        emit(PairLoaded(run_id=rid, name=pair.name, src_xyz=pair.src.xyz, src_rgb=pair.src.colors_or_grey(),
-                             tgt_xyz=pair.tgt.xyz, tgt_rgb=pair.tgt.colors_or_grey(), T_gt=pair.T_gt))
-        if cfg.coarse == "none":
-            if init is None:
-                raise ConfigError("coarse 'none' needs a start pose (init)")
-            T = np.asarray(init, dtype=np.float64)
-            result = RegistrationResult(T, T, True, "coarse stage skipped; start pose given", 0, 0.0, "init")
-            self._fine(pair, result, None, rid, cancel, timings, emit)
-            timings["total"] = time.perf_counter() - t_start
-            self._startup_timing(timings)
-            result.timings = timings
-            return self._with_metrics(result, pair)
-
-        # 1. superpoints and their Gaussians (eq. 4)
-        t = time.perf_counter()
-        sides: dict[str, SuperpointCloud] = {}
-        for side, cloud in (("src", pair.src), ("tgt", pair.tgt)):
-            sc = build_superpoints(cloud, cfg.preprocess, cfg.superpoints)
-            sides[side] = sc
-            g = sc.gaussians
-            emit(SuperpointGaussians(run_id=rid, side=side, means=g.means, covariances=g.covariances,
-                                          rgb=g.rgb, opacity=g.opacity))
-            check()
-        t = lap("superpoints", t)
-        src, tgt = sides["src"], sides["tgt"]
-
-        # 2. superpoint matching, then point matching inside matched patches
-        # 3. robust hypothesis (LGR | RANSAC), ranked by the overlap it creates
-        e = cfg.estimator
-        verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
-        m, est, patches, t = self._match(self.matcher, src, tgt, verify, lap, t)
-        ok, reason = self._success(est, patches)
-        used = cfg.matcher
-        if not ok and self.fallback is not None:  # the learned evidence is too thin: the training-free matcher tries
-            check()
-            m2, est2, patches2, t = self._match(self.fallback, src, tgt, verify, lap, t)
-            ok2, reason2 = self._success(est2, patches2)
-            if ok2:
-                m, est, patches, used = m2, est2, patches2, "fpfh"
-                ok, reason = ok2, f"{reason2} (training-free matcher; the learned one: {reason})"
-        self._emit_matches(emit, rid, pair, src, tgt, m)
-        emit(CoarsePose(run_id=rid, T=est.T, method=est.method, n_inliers=est.n_inliers,
-                             inlier_ratio=est.inlier_ratio))
-        check()
-
-        # 4. Gaussian superpoint registration (eq. 6-9)
-        details: dict[str, Any] = {"matcher": used, "n_superpoints": [len(src.superpoints), len(tgt.superpoints)],
-                                   "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
-                                   "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap,
-                                   "inlier_patches": patches}
-        T_coarse = est.T
-        if cfg.gaussian_registration.enabled and est.n_inliers >= 3:
-            T_coarse, kept = self._gaussian_registration(src, tgt, est, details)
-            emit(CoarsePose(run_id=rid, T=T_coarse, method="gaussian", n_inliers=est.n_inliers,
-                                 inlier_ratio=est.inlier_ratio, kept=kept))
-            t = lap("gaussian_registration", t)
-
-        result = RegistrationResult(T_coarse, T_coarse, ok, reason, est.n_inliers, est.inlier_ratio,
-                                    est.method, timings, [], {}, details)
-        if cfg.fine.enabled and ok:  # 5. fine refinement (eq. 10-17) from a trusted coarse pose only
-            self._fine(pair, result, (src.gaussians, tgt.gaussians), rid, cancel, timings, emit)
-        timings["total"] = time.perf_counter() - t_start
-        self._startup_timing(timings)
+    def _run(self, pair: Pair, init, run: _Run) -> RegistrationResult:
+        """Fig. 2, in order."""
+        run.emit(PairLoaded(run_id=run.id, name=pair.name, src_xyz=pair.src.xyz, src_rgb=pair.src.colors_or_grey(),
+                            tgt_xyz=pair.tgt.xyz, tgt_rgb=pair.tgt.colors_or_grey(), T_gt=pair.T_gt))
+        if self.config.coarse == "none":
+            coarse = self._given(init)
+        else:
+            src, tgt = self._superpoints(pair, run)                          # 1. superpoint Gaussians (eq. 4)
+            coarse = self._coarse(pair, src, tgt, run)                      # 2-3. matching, hypothesis, gate
+            coarse = self._gaussian_registration(coarse, run)               # 4. eq. 6-9
+        result = self._result(coarse, run)
+        if self.fine is not None and coarse.verdict.ok:                     # 5. fine (eq. 10-17), then polish
+            self._fine(pair, result, coarse, run)
+        run.timings["total"] = time.perf_counter() - run.t_start
+        self._startup_timing(run.timings)
         self._with_metrics(result, pair)
-        if pair.T_gt is not None:  # after the timings: metrics are not the pipeline's work
-            result.metrics.update(self._match_metrics(pair, src, tgt, m))
+        if pair.T_gt is not None and coarse.src is not None:  # after the timings: metrics are not the pipeline's work
+            result.metrics.update(self._match_metrics(pair, coarse.src, coarse.tgt, coarse.matches))
         return result
 
-    def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, lap, t: float):
-        """One matcher's correspondences and the estimator's pose on them: (matches, estimate, inlier
-        patch pairs, lap time)."""
+    def _given(self, init) -> Coarse:
+        if init is None:
+            raise ConfigError("coarse 'none' needs a start pose (init)")
+        T = np.asarray(init, dtype=np.float64)
+        return Coarse(None, None, None, None, Verdict(True, "coarse stage skipped; start pose given", 0), "init", T)
+
+    def _superpoints(self, pair: Pair, run: _Run) -> tuple[SuperpointCloud, SuperpointCloud]:
+        sides = []
+        for side, cloud in (("src", pair.src), ("tgt", pair.tgt)):
+            sc = self.superpoints(cloud)
+            g = sc.gaussians
+            run.emit(SuperpointGaussians(run_id=run.id, side=side, means=g.means, covariances=g.covariances,
+                                         rgb=g.rgb, opacity=g.opacity))
+            run.check()
+            sides.append(sc)
+        run.lap("superpoints")
+        return sides[0], sides[1]
+
+    def _coarse(self, pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, run: _Run) -> Coarse:
+        """Matches -> hypothesis -> verdict; when the learned matcher's evidence is too thin, the
+        training-free matcher tries (``matcher_fallback``) and is kept if it passes."""
+        e = self.config.estimator
+        verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
+        m, est, verdict = self._match(self.matcher, src, tgt, verify, run)
+        used = self.config.matcher
+        if not verdict.ok and self.fallback is not None:
+            run.check()
+            m2, est2, v2 = self._match(self.fallback, src, tgt, verify, run)
+            if v2.ok:
+                m, est, used = m2, est2, "fpfh"
+                verdict = Verdict(True, f"{v2.reason} (training-free matcher; the learned one: {verdict.reason})",
+                                  v2.patches)
+        self._emit_matches(run.emit, run.id, pair, src, tgt, m)
+        run.emit(CoarsePose(run_id=run.id, T=est.T, method=est.method, n_inliers=est.n_inliers,
+                            inlier_ratio=est.inlier_ratio))
+        run.check()
+        return Coarse(src, tgt, m, est, verdict, used, est.T)
+
+    def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run):
+        """One matcher's correspondences, the estimator's pose on them and the gate's verdict."""
         m = matcher(src, tgt)
-        t = lap("matching", t)
-        est = self._estimate(m, verify)
-        t = lap("estimator", t)
-        return m, est, _inlier_patches(m.group, est.inliers), t
+        run.lap("matching")
+        est = self.estimator(m, verify)
+        run.lap("estimator")
+        return m, est, self.gate(est, m.group)
+
+    def _gaussian_registration(self, c: Coarse, run: _Run) -> Coarse:
+        if self.gaussian is None or c.estimate.n_inliers < 3:
+            return c
+        g = self.gaussian(c.src, c.tgt, c.estimate.T)
+        run.emit(CoarsePose(run_id=run.id, T=g.T, method="gaussian", n_inliers=c.estimate.n_inliers,
+                            inlier_ratio=c.estimate.inlier_ratio, kept=g.kept))
+        run.lap("gaussian_registration")
+        return dataclasses.replace(c, T=g.T, gaussian=g)
+
+    def _result(self, c: Coarse, run: _Run) -> RegistrationResult:
+        if c.estimate is None:  # the start pose was given
+            return RegistrationResult(c.T, c.T, True, c.verdict.reason, 0, 0.0, "init", run.timings)
+        est, m = c.estimate, c.matches
+        details: dict[str, Any] = {"matcher": c.matcher, "n_superpoints": [len(c.src.superpoints), len(c.tgt.superpoints)],
+                                   "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
+                                   "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap,
+                                   "inlier_patches": c.verdict.patches}
+        if c.gaussian is not None:
+            details["gaussian_registration"] = c.gaussian.details()
+        return RegistrationResult(c.T, c.T, c.verdict.ok, c.verdict.reason, est.n_inliers, est.inlier_ratio,
+                                  est.method, run.timings, [], {}, details)
 
     def _startup_timing(self, timings: dict[str, float]) -> None:
         """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
@@ -262,104 +316,51 @@ class Pipeline:
             sp_inl = _residual(gt, src.superpoints[m.sp_src], tgt.superpoints[m.sp_tgt]) < self.config.superpoints.voxel
             pt_inl = _residual(gt, m.src_xyz, m.tgt_xyz) < metrics.IR_THRESHOLD
         emit(Correspondences(run_id=rid, kind="superpoint", src_idx=m.sp_src, tgt_idx=m.sp_tgt,
-                                  scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
-                                  tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
+                             scores=m.sp_scores, src_xyz=src.superpoints[m.sp_src],
+                             tgt_xyz=tgt.superpoints[m.sp_tgt], inlier_mask=sp_inl))
         emit(Attention(run_id=rid, layer=0, kind="match" if m.attention else "descriptor", side="src",
-                            query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
+                       query_idx=np.arange(len(m.sim_topk_idx)), key_idx=m.sim_topk_idx, weights=m.sim_topk))
         for layer, kind, side, key_idx, weights in m.attention:  # the learned network's self/cross layers
             emit(Attention(run_id=rid, layer=layer, kind=kind, side=side, query_idx=np.arange(len(key_idx)),
-                                key_idx=key_idx, weights=weights))
+                           key_idx=key_idx, weights=weights))
         emit(Correspondences(run_id=rid, kind="point", src_idx=m.src_idx, tgt_idx=m.tgt_idx, scores=m.scores,
-                                  src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
+                             src_xyz=m.src_xyz, tgt_xyz=m.tgt_xyz, inlier_mask=pt_inl))
 
-    def _gaussian_registration(self, src: SuperpointCloud, tgt: SuperpointCloud, est: Estimate,
-                               details: dict[str, Any]) -> tuple[np.ndarray, bool]:
-        """Eq. 6-9 from the estimator's pose; the refined pose is kept when it lays the source on the
-        target's surface at least as tightly and its colors agree about as well (:class:`SurfaceResidual`,
-        a precision-sensitive judge: the hypothesis ranking's overlap score saturates for any good pose).
-        Returns (pose, kept)."""
-        cfg = self.config
-        gr = cfg.gaussian_registration
-        g = gaussian_registration(src.gaussians, tgt.gaussians, est.T, voxel=cfg.superpoints.voxel,
-                                  lambda_d=gr.lambda_d, gamma=gr.gamma, distance_scale=gr.distance_scale,
-                                  weighting=gr.weighting, candidates=gr.candidates,
-                                  max_iterations=gr.max_iterations, tolerance=gr.tolerance,
-                                  max_correction_deg=gr.max_correction_deg)
-        judge = SurfaceResidual(src.xyz, src.rgb, tgt.xyz, tgt.rgb, tau=gr.judge_tau * cfg.preprocess.voxel)
-        (r_seed, r_g), (c_seed, c_g) = judge(np.stack([est.T, g.T]))
-        kept = bool(g.rejected is None and r_g <= r_seed and c_g <= c_seed * (1 + gr.judge_color_tolerance))
-        details["gaussian_registration"] = {"iterations": g.iterations, "converged": g.converged,
-                                            "residual_seed": float(r_seed), "residual": float(r_g),
-                                            "color_residual_seed": float(c_seed), "color_residual": float(c_g),
-                                            "kept": kept, "rejected": g.rejected}
-        return (g.T if kept else est.T), kept
-
-    def _fine(self, pair: Pair, result: RegistrationResult, superpoints, rid: str, cancel, timings, emit) -> None:
-        """Run the fine stage from ``result.transform``, emitting one RefineStep per iteration."""
-        from gegs.registration.fine import refine
-
-        fc = dataclasses.replace(self.config.fine, device=self.config.device)
+    def _fine(self, pair: Pair, result: RegistrationResult, c: Coarse, run: _Run) -> None:
+        """The fine stage from ``result.transform`` (one RefineStep event per iteration), then the polish."""
         t0 = time.perf_counter()
 
         def on_step(it: FineIteration, images):
-            emit(RefineStep(run_id=rid, iteration=it.iteration, T=np.asarray(it.T), loss_photo=it.loss_photo,
-                                 loss_geo=it.loss_geo, loss_total=it.loss_total, renders=images, level=it.level,
-                                 voxel=it.voxel, photometric=bool(it.n_pix)))
+            run.emit(RefineStep(run_id=run.id, iteration=it.iteration, T=np.asarray(it.T), loss_photo=it.loss_photo,
+                                loss_geo=it.loss_geo, loss_total=it.loss_total, renders=images, level=it.level,
+                                voxel=it.voxel, photometric=bool(it.n_pix)))
 
         def on_views(v) -> None:
-            emit(RenderViews(run_id=rid, names=tuple(f"view{k}" for k in range(len(v.viewmats))),
-                                  viewmats=np.asarray(v.viewmats), Ks=np.asarray(v.Ks), width=int(v.width),
-                                  height=int(v.height)))
+            run.emit(RenderViews(run_id=run.id, names=tuple(f"view{k}" for k in range(len(v.viewmats))),
+                                 viewmats=np.asarray(v.viewmats), Ks=np.asarray(v.Ks), width=int(v.width),
+                                 height=int(v.height)))
 
-        fr = refine(pair.src.xyz, pair.src.colors_or_grey(), pair.tgt.xyz, pair.tgt.colors_or_grey(),
-                    result.transform, fc, superpoints=superpoints, on_step=on_step,
-                    should_stop=(lambda: cancel.is_set()) if cancel is not None else None, on_views=on_views)
-        if cancel is not None and cancel.is_set():
-            raise Cancelled(getattr(cancel, "reason", None) or "cancelled")
+        superpoints = (c.src.gaussians, c.tgt.gaussians) if c.src is not None else None
+        fr = self.fine(pair, result.transform, superpoints=superpoints, on_step=on_step,
+                       should_stop=(lambda: run.cancel.is_set()) if run.cancel is not None else None, on_views=on_views)
+        run.check()
         result.transform = fr.T
         result.iterations = fr.iterations
         result.details["fine"] = {"converged": fr.converged, "reason": fr.reason, "loss_start": fr.loss_start,
                                   "loss_final": fr.loss_final, "n_iterations": len(fr.iterations),
                                   "photometric": fr.photometric, "degeneracy": fr.degeneracy}
-        if fc.polish == "colored_icp" and pair.src.rgb is not None and pair.tgt.rgb is not None:
-            from gegs.registration.polish import colored_icp_polish
-
-            po = colored_icp_polish(pair.src.xyz, pair.src.rgb, pair.tgt.xyz, pair.tgt.rgb, fr.T, voxel=fc.polish_voxel,
-                                    iterations=fc.polish_iterations, geo_tolerance=fc.polish_geo_tolerance,
-                                    color_tolerance=fc.polish_color_tolerance)
+        po = self.polish(pair, fr.T)
+        if po is not None:
             result.transform = po.T
             result.details["fine"]["polish"] = {k: v for k, v in asdict(po).items() if k not in ("T", "T_candidate")}
-        timings["fine"] = time.perf_counter() - t0
+        run.timings["fine"] = time.perf_counter() - t0
 
-    def _estimate(self, m, verify) -> Estimate:
-        e = self.config.estimator
-        method = self.config.coarse
-        if method == "ransac":
-            return ransac(m.src_xyz, m.tgt_xyz, m.scores, tau=e.inlier_threshold, iterations=e.ransac_iterations,
-                          rounds=e.refine_iterations, seed=e.seed, verify=verify,
-                          agreement_weight=e.agreement_weight)
-        return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
-                   seeds=e.compatibility_seeds, verify=verify, agreement_weight=e.agreement_weight)
-
-    def _success(self, est: Estimate, patches: int) -> tuple[bool, str]:
-        """Whether the coarse pose can be trusted, read from the match evidence alone (no ground truth);
-        the thresholds' calibration: ``benchmarks/success_gate.py``."""
-        e = self.config.estimator
-        if est.n_inliers < e.min_inliers:
-            return False, (f"too few inliers: {est.n_inliers} correspondences agree with the best pose "
-                           f"(need {e.min_inliers}); the clouds may not overlap")
-        if est.inlier_ratio < e.min_inlier_ratio:
-            return False, (f"too few inliers: {est.inlier_ratio:.1%} of correspondences agree with the best "
-                           f"pose (need {e.min_inlier_ratio:.0%}); the clouds may not overlap")
-        if patches < e.min_inlier_patches:
-            return False, (f"inliers from too few places: the {est.n_inliers} inlier correspondences lie in "
-                           f"{patches} superpoint patch pairs (need {e.min_inlier_patches}); the clouds may "
-                           f"not overlap")
-        if est.overlap is not None and est.overlap < e.min_overlap:
-            return False, (f"too little overlap: the best pose puts {est.overlap:.0%} of the source on the "
-                           f"target's surface (need {e.min_overlap:.0%}); the clouds may not overlap")
-        return True, (f"{est.n_inliers} inlier correspondences ({est.inlier_ratio:.1%}) in {patches} patch pairs"
-                      + (f", {est.overlap:.0%} of the source on the target" if est.overlap is not None else ""))
+    def _evaluate(self, result: RegistrationResult, pair: Pair, distance: float | None, points) -> None:
+        """Open3D's ``fitness`` / ``inlier_rmse`` of the final pose (no ground truth needed)."""
+        d = FITNESS_VOXELS * float(self.config.preprocess.voxel) if distance is None else float(distance)
+        P, Q = points if points is not None else (pair.src.xyz, pair.tgt.xyz)
+        result.fitness, result.inlier_rmse = metrics.fitness(P, Q, result.transform, d)
+        result.max_correspondence_distance = d
 
     @staticmethod
     def _match_metrics(pair: Pair, src: SuperpointCloud, tgt: SuperpointCloud, m) -> dict[str, float]:
@@ -380,6 +381,25 @@ class Pipeline:
         return result
 
 
+class _Run:
+    """One run's state: its id, observers, cancel flag and stage timings (``lap``)."""
+
+    def __init__(self, rid: str, emit, cancel: threading.Event | None) -> None:
+        self.id, self.emit, self.cancel = rid, emit, cancel
+        self.timings: dict[str, float] = {}
+        self.t_start = self._t = time.perf_counter()
+
+    def check(self) -> None:
+        if self.cancel is not None and self.cancel.is_set():
+            raise Cancelled(getattr(self.cancel, "reason", None) or "cancelled")
+
+    def lap(self, name: str) -> None:
+        """Add the time since the previous lap to ``timings[name]``."""
+        t = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + (t - self._t)
+        self._t = t
+
+
 def register(pair: Pair, config: RegistrationConfig | None = None, observers=(), **kw) -> RegistrationResult:
     """One-shot convenience: ``Pipeline(config, observers).run(pair, **kw)``."""
     return Pipeline(config, observers).run(pair, **kw)
@@ -394,13 +414,6 @@ class _Both:
     def __call__(self, event) -> None:
         for d in self.dispatchers:
             d(event)
-
-
-def _inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:
-    """How many superpoint matches (patch pairs) the inlier correspondences come from. Matches inside
-    one patch pair agree with *some* pose almost always; agreement across many patches is evidence."""
-    g = np.asarray(group)[np.asarray(inliers, dtype=bool)]
-    return int(len(np.unique(g[g >= 0])))
 
 
 def _residual(T, P, Q):

@@ -51,3 +51,32 @@ def test_a_huge_value_is_not_echoed_whole():
     with pytest.raises(ConfigError) as e:
         RegistrationConfig.from_dict({"k" * 100_000: 1})
     assert len(str(e.value)) < 2000
+
+
+def test_resolve_layers_overrides_and_skips_what_was_not_given():
+    """config.resolve: the one way CLI, API, app and bench make a run's config (issue #24)."""
+    from gegs.config import RegistrationConfig, resolve
+
+    base = {"matcher": "fpfh", "fine": {"enabled": False, "polish": "none"}}
+    cfg = resolve(base, {"coarse": None, "device": None, "fine": {"enabled": None, "photometric": "on"}},
+                  {"estimator": {"min_inliers": 20}})
+    assert cfg.matcher == "fpfh" and cfg.coarse == RegistrationConfig().coarse  # None: not given
+    assert cfg.fine.enabled is False and cfg.fine.polish == "none" and cfg.fine.photometric == "on"
+    assert cfg.estimator.min_inliers == 20
+    assert base == {"matcher": "fpfh", "fine": {"enabled": False, "polish": "none"}}  # the caller's dict unchanged
+    obj = RegistrationConfig()
+    out = resolve(obj, {"matcher": "fpfh"})
+    assert out is not obj and out.matcher == "fpfh" and obj.matcher == "learned"
+    assert resolve().to_dict() == RegistrationConfig().to_dict()
+
+
+def test_resolve_names_a_bad_override():
+    from gegs.config import resolve
+    from gegs.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"config\.fine: unknown key 'nope'"):
+        resolve(None, {"fine": {"nope": 1}})
+    with pytest.raises(ConfigError, match="expected a gegs.RegistrationConfig, a dict or None"):
+        resolve("fine.json")
+    with pytest.raises(ConfigError, match="estimator.min_inliers"):
+        resolve({}, {"estimator": {"min_inliers": -5}})

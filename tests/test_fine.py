@@ -279,7 +279,7 @@ def test_opacity_normalized_color_removes_most_of_the_photometric_bias_at_the_ex
 def test_photometric_normal_equations_kernel_matches_the_numpy_form(icl):
     """The numba pass over the pixels (H and g of eq. 10's Jacobian) equals the whole-array numpy form,
     borders (one-sided gradients), several views and per-view exposure gains included."""
-    from gegs.registration._photo_kernel import (
+    from gegs.registration.fine._photo_kernel import (
         photometric_normal_equations,
         photometric_normal_equations_numpy,
     )

@@ -167,3 +167,40 @@ def test_thin_learned_evidence_falls_back_to_the_training_free_matcher():
     assert metrics.rre(res.transform, pair.T_gt) < 5 and metrics.rte(res.transform, pair.T_gt) < 0.1
     alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False})).run(pair)
     assert not alone.success and alone.details["matcher"] == "learned"
+
+
+def test_stages_are_objects_built_once_and_a_matcher_is_any_object_that_returns_matches(pairs_dir):
+    """Issue #24: Pipeline.__init__ builds each stage from its config block; run calls them in Fig. 2's
+    order. A user's own matcher (the Matcher contract: ``m(src, tgt) -> Matches``) drops in."""
+    from gegs.registration.estimators import Estimator
+    from gegs.registration.gate import SuccessGate
+    from gegs.registration.gaussian_reg import GaussianRefiner
+    from gegs.registration.matching import FPFHMatcher, Matches
+    from gegs.registration.superpoints import Superpoints
+
+    cfg = RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"enabled": False}})
+    pipe = Pipeline(cfg)
+    assert isinstance(pipe.superpoints, Superpoints) and isinstance(pipe.matcher, FPFHMatcher)
+    assert isinstance(pipe.estimator, Estimator) and isinstance(pipe.gate, SuccessGate)
+    assert isinstance(pipe.gaussian, GaussianRefiner) and pipe.fine is None
+
+    seen = []
+
+    class Recording:
+        name = "recording"
+
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, src, tgt) -> Matches:
+            m = self.inner(src, tgt)
+            seen.append(len(m))
+            return m
+
+    pipe.matcher = Recording(pipe.matcher)
+    pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
+    res = pipe.run(pair)
+    assert len(seen) == 1 and res.details["n_point_matches"] == seen[0] > 0
+    assert res.success and res.metrics["rre_deg"] < 15, res.reason
+    # Open3D's fields are on the one result type
+    assert res.transformation is res.transform and 0 < res.fitness <= 1 and res.inlier_rmse > 0

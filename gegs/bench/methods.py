@@ -72,11 +72,11 @@ class MethodRun:
 def method_config(method: str, config: dict | None = None) -> dict[str, Any]:
     """The full RegistrationConfig (as a dict) a GeGS method runs with: the user's overrides, then the
     method's switch. What the debugger's "open" uses to rerun the pair exactly."""
-    from gegs.config import RegistrationConfig, merge_overrides
+    from gegs.config import resolve
 
     if method not in GEGS_SWITCHES:
         raise ValueError(f"{method!r} is not a GeGS method")
-    return RegistrationConfig.from_dict(merge_overrides(config or {}, GEGS_SWITCHES[method])).to_dict()
+    return resolve(config, GEGS_SWITCHES[method]).to_dict()
 
 
 class _Points:

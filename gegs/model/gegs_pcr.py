@@ -24,6 +24,7 @@ from gegs.model.gaussian_encoder import GaussianEncoder
 from gegs.model.inputs import SideInputs
 from gegs.model.matching import (
     PointMatcher,
+    descriptor_point_matches,
     extract_point_matches,
     superpoint_scores,
     top_superpoint_matches,
@@ -146,12 +147,18 @@ class GeGSPCR(nn.Module):
 
     @torch.no_grad()
     def match(self, out: NetworkOutput, src: SideInputs, tgt: SideInputs, *, top_k: int = 3,
-              max_matches: int = 256, threshold: float = 0.05) -> MatchOutput:
+              max_matches: int = 256, threshold: float = 0.05, points: str = "sinkhorn") -> MatchOutput:
+        """Superpoint matches, then point matches inside them: by the Sinkhorn assignment (``points=
+        'sinkhorn'``, probability > ``threshold``) or as mutual nearest neighbours of the training-free
+        descriptor (``'descriptor'``: the network chooses the patch pairs, FPFH + color the points)."""
         vs, vt = src.mask.any(1), tgt.mask.any(1)
         S = superpoint_scores(out.sp_src, out.sp_tgt, vs.float(), vt.float())
         i, j, sc = top_superpoint_matches(S, top_k, max_matches)
-        la = self.match_patches(out, src.patches[i], tgt.patches[j])
-        g, a, b, prob = extract_point_matches(la, src.patches[i], tgt.patches[j], threshold)
+        if points == "descriptor":
+            g, a, b, prob = descriptor_point_matches(src.desc, tgt.desc, src.patches[i], tgt.patches[j])
+        else:
+            la = self.match_patches(out, src.patches[i], tgt.patches[j])
+            g, a, b, prob = extract_point_matches(la, src.patches[i], tgt.patches[j], threshold)
         score = prob * sc[g] / sc.max().clamp(min=1e-12) if len(sc) else prob
         return MatchOutput(i, j, sc, S, g, a, b, score)
 

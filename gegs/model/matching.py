@@ -175,3 +175,21 @@ def extract_point_matches(log_assign: torch.Tensor, ps: torch.Tensor, pt: torch.
     g, p = ok.nonzero(as_tuple=True)
     q = best_q[g, p]
     return g, ps[g, p], pt[g, q], prob[g, p]
+
+
+def descriptor_point_matches(ds: torch.Tensor, dt: torch.Tensor, ps: torch.Tensor, pt: torch.Tensor
+                             ) -> tuple[torch.Tensor, ...]:
+    """Mutual nearest neighbours of unit descriptors ds (Ns, D), dt (Nt, D) inside each patch pair ps (S, P),
+    pt (S, Q) (-1 padded): the training-free matcher's point level
+    (:func:`gegs.registration.matching.match_superpoints`). -> (group, src point, tgt point, cosine
+    clipped to [0, 1])."""
+    ms, mt = ps >= 0, pt >= 0
+    s = ds[ps.clamp(min=0)] @ dt[pt.clamp(min=0)].transpose(1, 2)  # (S, P, Q)
+    s = s.masked_fill(~(ms[:, :, None] & mt[:, None, :]), -2.0)
+    best_q = s.argmax(2)
+    best_p = s.argmax(1)
+    mutual = best_p.gather(1, best_q) == torch.arange(s.shape[1], device=s.device)[None]
+    ok = mutual & ms & mt.gather(1, best_q)
+    g, p = ok.nonzero(as_tuple=True)
+    q = best_q[g, p]
+    return g, ps[g, p], pt[g, q], s[g, p, q].clamp(0, 1)

@@ -243,3 +243,22 @@ def _pdist(x: np.ndarray) -> np.ndarray:
     x = x.astype(np.float32)
     sq = (x * x).sum(1)
     return np.sqrt(np.maximum(sq[:, None] + sq[None] - 2 * x @ x.T, 0))
+
+
+class Estimator:
+    """Stage 3 of Fig. 2: the robust hypothesis, built once from the ``estimator`` block and the
+    config's ``coarse`` choice (``'lgr'`` | ``'ransac'``). ``stage(matches, verify)`` -> :class:`Estimate`
+    on the matches' positions (``verify``: the pair's :class:`~gegs.registration.verify.OverlapVerifier`
+    or None)."""
+
+    def __init__(self, cfg, method: str = "lgr") -> None:  # cfg: gegs.config.EstimatorConfig
+        self.cfg, self.method = cfg, method
+
+    def __call__(self, m, verify: Callable[[np.ndarray], np.ndarray] | None) -> Estimate:
+        e = self.cfg
+        if self.method == "ransac":
+            return ransac(m.src_xyz, m.tgt_xyz, m.scores, tau=e.inlier_threshold, iterations=e.ransac_iterations,
+                          rounds=e.refine_iterations, seed=e.seed, verify=verify,
+                          agreement_weight=e.agreement_weight)
+        return lgr(m.src_xyz, m.tgt_xyz, m.scores, m.group, tau=e.inlier_threshold, rounds=e.refine_iterations,
+                   seeds=e.compatibility_seeds, verify=verify, agreement_weight=e.agreement_weight)

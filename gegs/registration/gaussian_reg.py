@@ -183,3 +183,51 @@ def _gicp_step(T, P, Q, Ss, St, w):
     dT[:3, :3] = so3_exp(xi[:3])
     dT[:3, 3] = xi[3:]
     return dT @ T
+
+
+@dataclass
+class GaussianRefinement:
+    """What stage 4 did: ``T`` the pose it hands on (the refined one when kept, else the seed), and the
+    evidence of its keep-or-not judgement (residuals at the seed and after, point-to-plane and color)."""
+
+    T: np.ndarray
+    kept: bool
+    iterations: int
+    converged: bool
+    residual_seed: float
+    residual: float
+    color_residual_seed: float
+    color_residual: float
+    rejected: str | None
+
+    def details(self) -> dict:
+        """The JSON block ``result.details['gaussian_registration']``."""
+        return {"iterations": self.iterations, "converged": self.converged, "residual_seed": self.residual_seed,
+                "residual": self.residual, "color_residual_seed": self.color_residual_seed,
+                "color_residual": self.color_residual, "kept": self.kept, "rejected": self.rejected}
+
+
+class GaussianRefiner:
+    """Stage 4 of Fig. 2 (eq. 6-9), built once from the ``gaussian_registration`` block and the two
+    voxels it measures in. ``stage(src, tgt, T_seed)`` (SuperpointClouds) -> :class:`GaussianRefinement`.
+
+    The refined pose is kept when it lays the source on the target's surface at least as tightly and its
+    colors agree about as well (:class:`~gegs.registration.verify.SurfaceResidual`, a precision-sensitive
+    judge: the hypothesis ranking's overlap score saturates for any good pose)."""
+
+    def __init__(self, cfg, sp_voxel: float, dense_voxel: float) -> None:  # cfg: GaussianRegistrationConfig
+        self.cfg, self.sp_voxel, self.dense_voxel = cfg, sp_voxel, dense_voxel
+
+    def __call__(self, src, tgt, T_seed: np.ndarray) -> GaussianRefinement:
+        from gegs.registration.verify import SurfaceResidual
+
+        gr = self.cfg
+        g = gaussian_registration(src.gaussians, tgt.gaussians, T_seed, voxel=self.sp_voxel, lambda_d=gr.lambda_d,
+                                  gamma=gr.gamma, distance_scale=gr.distance_scale, weighting=gr.weighting,
+                                  candidates=gr.candidates, max_iterations=gr.max_iterations,
+                                  tolerance=gr.tolerance, max_correction_deg=gr.max_correction_deg)
+        judge = SurfaceResidual(src.xyz, src.rgb, tgt.xyz, tgt.rgb, tau=gr.judge_tau * self.dense_voxel)
+        (r_seed, r_g), (c_seed, c_g) = judge(np.stack([T_seed, g.T]))
+        kept = bool(g.rejected is None and r_g <= r_seed and c_g <= c_seed * (1 + gr.judge_color_tolerance))
+        return GaussianRefinement(g.T if kept else np.asarray(T_seed), kept, g.iterations, g.converged,
+                                  float(r_seed), float(r_g), float(c_seed), float(c_g), g.rejected)

@@ -25,7 +25,8 @@ class LearnedMatcher:
         except InputError as e:  # a config names the weights: say which field
             raise ConfigError(f"config model.weights: {e}") from None
         # inference-time knobs come from the user's config; the architecture from the checkpoint
-        for k in ("superpoint_top_k", "max_superpoint_matches", "point_threshold", "attention_top_k"):
+        for k in ("superpoint_top_k", "max_superpoint_matches", "point_threshold", "attention_top_k",
+                  "point_matching", "global_matches"):
             setattr(self.mcfg, k, getattr(mcfg, k))
         self.sp_voxel = sp_voxel
         self.device = device
@@ -40,7 +41,7 @@ class LearnedMatcher:
         with torch.inference_mode():
             out = self.net(s_in, t_in, record_top_k=m.attention_top_k)
             mo = self.net.match(out, s_in, t_in, top_k=m.superpoint_top_k, max_matches=m.max_superpoint_matches,
-                                threshold=m.point_threshold)
+                                threshold=m.point_threshold, points=m.point_matching)
         npy = lambda x: x.detach().cpu().numpy()  # noqa: E731
         src_idx, tgt_idx = npy(mo.src_idx).astype(np.int64), npy(mo.tgt_idx).astype(np.int64)
         ps, pt = npy(s_in.points), npy(t_in.points)
@@ -56,4 +57,10 @@ class LearnedMatcher:
             attention=[(a.layer, a.kind, a.side, npy(a.key_idx).astype(np.int64), npy(a.weights).astype(np.float32))
                        for a in out.attention],
         )
+        if m.global_matches:
+            from gegs.geometry.features import DescribedCloud
+            from gegs.registration.matching import add_global_matches
+
+            d = lambda x: DescribedCloud(npy(x.points), None, None, npy(x.desc))  # noqa: E731
+            matches = add_global_matches(matches, d(s_in), d(t_in))
         return matches

@@ -92,3 +92,20 @@ def colored_icp_polish(src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.nda
                            "against its start")
     return PolishResult(T1 if kept else T0, kept, T1, float(g0), float(g1), float(c0), float(c1),
                         time.perf_counter() - t0, why)
+
+
+class Polish:
+    """The fine stage's last step (``fine.polish``), built once from the ``fine`` block: ``stage(pair,
+    T)`` -> :class:`PolishResult`, or None when it does not apply (polish off, or a cloud without
+    color: colored ICP needs both)."""
+
+    def __init__(self, cfg) -> None:  # cfg: gegs.config.FineConfig
+        self.cfg = cfg
+
+    def __call__(self, pair, T: np.ndarray) -> PolishResult | None:
+        c = self.cfg
+        if c.polish != "colored_icp" or pair.src.rgb is None or pair.tgt.rgb is None:
+            return None
+        return colored_icp_polish(pair.src.xyz, pair.src.rgb, pair.tgt.xyz, pair.tgt.rgb, T, voxel=c.polish_voxel,
+                                  iterations=c.polish_iterations, geo_tolerance=c.polish_geo_tolerance,
+                                  color_tolerance=c.polish_color_tolerance)

@@ -44,3 +44,14 @@ def build_superpoints(cloud: PointCloud, pre: PreprocessConfig, sp: SuperpointCo
     g = fit_gaussians(xyz, rgb, part, normal_lambda=sp.normal_lambda, lambda_mode=sp.lambda_mode,
                       min_scale=sp.min_scale)
     return SuperpointCloud(xyz, rgb, cloud.has_color, g.means.copy(), part, g)
+
+
+class Superpoints:
+    """Stage 1 of Fig. 2 (eq. 4), built once from the ``preprocess`` and ``superpoints`` config blocks:
+    ``stage(cloud)`` -> :class:`SuperpointCloud`."""
+
+    def __init__(self, pre: PreprocessConfig, sp: SuperpointConfig) -> None:
+        self.pre, self.sp = pre, sp
+
+    def __call__(self, cloud: PointCloud) -> SuperpointCloud:
+        return build_superpoints(cloud, self.pre, self.sp)

@@ -1,9 +1,9 @@
-"""The photometric term's normal equations in one pass over the pixels (numba; fine.photometric_terms).
+"""The photometric term's normal equations in one pass over the pixels (numba; photometric.photometric_terms).
 
 Why a kernel: the numpy form builds a (pixels x channels x 6) Jacobian, its weighted copy and the image
 gradients as whole arrays, ~16 ms a call at 4 x 96 px, a third of a photometric LM iteration (measured,
 issue #10); accumulated pixel by pixel into the 21 + 6 numbers of H and g it is ~1 ms. The formula is
-the one :func:`gegs.registration.fine.photometric_terms` documents (direct alignment, eq. 12-17):
+the one :mod:`gegs.registration.fine.photometric` documents (direct alignment, eq. 12-17):
 
     dI/dxi = -a grad(I) . du/dx . [-[x]_x, I] = -a [x x q, q],  q = (du/dx)^T grad(I)
 

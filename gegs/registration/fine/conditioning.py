@@ -1,0 +1,36 @@
+"""The degeneracy test behind ``photometric='auto'``: is the pose pinned by geometry alone?
+
+A flat wall or a corridor leaves directions of the pose that point-to-plane distances
+cannot see; only color (L_photo) can. The test measures that at the start pose and
+:func:`~gegs.registration.fine.refine` turns L_photo on when the ratio is below ``degenerate_ratio``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gegs.config import FineConfig
+from gegs.geometry.neighbors import estimate_normals
+from gegs.geometry.se3 import apply
+from gegs.geometry.subsample import grid_subsample
+from gegs.registration.fine.geometric import geometric_terms
+from gegs.registration.fine.levels import Level
+
+
+def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineConfig, voxel: float = 0.04) -> float:
+    """How well geometry alone constrains the pose at T: the smallest over the largest eigenvalue of
+    the point-to-plane Hessian, rotation columns scaled by the overlap's radius (so the ratio has no
+    units). A plane leaves three directions free (ratio ~1e-6); rooms measure >= 8e-4 here."""
+    sx, _, _ = grid_subsample(src_xyz, None, voxel)
+    tx, _, _ = grid_subsample(tgt_xyz, None, voxel)
+    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), estimate_normals(tx, 2.5 * voxel), cKDTree(sx),
+               cKDTree(tx), None, None, 0.0)
+    _, H, _, n = geometric_terms(lv, T, s, 3 * voxel, False)
+    if n < 10:
+        return 0.0
+    x = apply(T, lv.src_xyz)
+    r = float(np.linalg.norm(x - x.mean(0), axis=1).mean())
+    D = np.diag([r, r, r, 1.0, 1.0, 1.0])
+    e = np.linalg.eigvalsh(D @ H @ D)
+    return float(max(e[0], 0.0) / max(e[-1], 1e-30))

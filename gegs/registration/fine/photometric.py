@@ -1,0 +1,96 @@
+"""``L_photo`` (eq. 10) at a pose, its normal equations, and its gradient through the rasterizer.
+
+Readings of the paper's gaps (each behind a config flag):
+
+- eq. 10's ``d_i`` ("pixel distance between the source and target") is read as the gap between the two
+  renders' expected depths at pixel i, in units of the level's voxel (``depth_units='voxel'``; with
+  metres, gamma_d in [1, 3] would weigh a 5 cm gap and a 0 cm gap alike); the weight and the overlap
+  mask (both alphas > 0.5) are held fixed within an iteration (stopped gradient).
+- Exposure: the source render is corrected per view and channel first (:mod:`.color_correction`).
+- Scale: eq. 11 adds losses of different units, so each is normalized: color residuals by
+  ``sigma_photo``, averaged over the weighted pixels and channels (point-to-plane residuals by the
+  level voxel, :mod:`.geometric`); lambda_p then means what the paper's range [0.1, 1] suggests.
+
+The photometric Jacobian (:func:`photometric_terms`, the LM solver's) is the direct-alignment one
+(eq. 14-17): moving the source by ``xi`` moves the rendered source image by the optical flow of the
+surface point seen at each pixel (back-projected at the rendered depth), so
+``dI/dxi = -grad(I) . du/dX . R_view . [-[x]_x, I]``. It needs one render per view and iteration and no
+backward pass; :mod:`._photo_kernel` accumulates it. :func:`photometric_gradient_autograd` computes the
+gradient through the rasterizer's backward instead, for checking; the Adam solver descends the same
+differentiable loss (:func:`_photo_loss_torch`). That loss has no exposure correction: it matches
+:func:`photometric_terms` with ``color_correction='none'``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from gegs.config import FineConfig
+from gegs.registration.fine._photo_kernel import photometric_normal_equations
+from gegs.registration.fine.color_correction import exposure
+from gegs.registration.fine.levels import Level
+from gegs.registration.fine.render import _photo_color, _render
+from gegs.render.cameras import Views
+from gegs.render.rasterize import rasterize
+
+
+def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig):
+    """Eq. 10 with affine exposure correction: (loss, H (6,6), g (6,), n_pixels)."""
+    I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device, s.photo_color == "normalized")
+    I_t, A_t, D_t = tgt_render
+    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+    scale = lv.voxel if s.depth_units == "voxel" else 1.0
+    omega = np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask  # stopped gradient
+    C = I_s.shape[-1]
+    a, b = exposure(I_s, I_t, omega, s.color_correction)
+    Ic = I_s * a[:, None, None, :] + b[:, None, None, :]
+    r = (Ic - I_t) / s.sigma_photo  # (V, H, W, C)
+    n_pix = float(omega.sum())
+    if n_pix < 10:
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
+    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
+    # direct-alignment Jacobian (module docstring), accumulated per pixel and channel in one pass
+    H, g = photometric_normal_equations(I_s, D_s, omega, r, views.Ks, views.viewmats, a, s.sigma_photo)
+    return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
+
+
+def _photo_weights(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> torch.Tensor:
+    """Eq. 10's per-pixel weights on the overlap mask at pose T, as a constant (stopped gradient)."""
+    _, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+    _, A_t, D_t = tgt_render
+    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+    scale = lv.voxel if s.depth_units == "voxel" else 1.0
+    return torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+
+
+def _photo_loss_torch(lv: Level, Tt: torch.Tensor, views: Views, I_t: np.ndarray, omega: torch.Tensor,
+                      s: FineConfig) -> torch.Tensor:
+    """L_photo of the source moved by the (differentiable) pose Tt, through the rasterizer's backward
+    (no exposure correction; on the CPU: its tensors are not moved to ``s.device``)."""
+    means, covs, cols, ops = (torch.from_numpy(a) for a in lv.gs_src)
+    R, t = Tt[:3, :3].float(), Tt[:3, 3].float()
+    out = rasterize(means @ R.T + t, R @ covs @ R.T, cols, ops, torch.from_numpy(views.viewmats.astype(np.float32)),
+                    torch.from_numpy(views.Ks.astype(np.float32)), views.width, views.height)
+    rgb = _photo_color(out.rgb, out.alpha) if s.photo_color == "normalized" else out.rgb
+    r = (rgb - torch.from_numpy(I_t)) / s.sigma_photo
+    return ((omega[..., None] * r * r).sum() / (2 * omega.sum() * r.shape[-1])).double()
+
+
+def photometric_gradient_autograd(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> np.ndarray:
+    """d L_photo / d xi at xi = 0 through the rasterizer's backward (masks and weights held fixed at
+    their values at T; no exposure correction, so compare with ``color_correction='none'``). Used to
+    check the direct-alignment Jacobian."""
+    omega = _photo_weights(lv, T, views, tgt_render, s)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    Tt = torch.linalg.matrix_exp(_twist_matrix(xi)) @ torch.from_numpy(T)
+    _photo_loss_torch(lv, Tt, views, tgt_render[0], omega, s).backward()
+    return xi.grad.numpy().copy()
+
+
+def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """se(3) hat of a (6,) twist (rotation first) as a 4x4 torch matrix (for ``matrix_exp``)."""
+    w, v = xi[:3], xi[3:]
+    z = torch.zeros((), dtype=xi.dtype)
+    W = torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+    return torch.cat([torch.cat([W, v[:, None]], 1), torch.zeros(1, 4, dtype=xi.dtype)], 0)
