@@ -18,17 +18,16 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException
 
 import gegs
-from app.api import router
-from app.bench import BenchRuns
-from app.bench import router as bench_router
 from app.jobs import DEFAULT_MAX_SECONDS, Job, JobManager, JobStore, StorageError, one_line
+from app.jobs.observers import ClosingObserver, recording_check
 from app.pairs import PairStore
 from app.rerun_viewer import RerunViewer
-from app.scene_proxy import router as scene_router
+from app.routes import ROUTERS
+from app.routes.bench import BenchRuns
+from app.routes.jobs import with_app_defaults
+from app.scene import SceneManager
 from app.security import RequestGuard, is_loopback
-from app.viser_scene import SceneManager
 from gegs.errors import GegsError
-from gegs.events import QueuedObserver
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 DEFAULT_MAX_UPLOAD_MB = 256
@@ -38,26 +37,6 @@ log = logging.getLogger(__name__)
 def default_home() -> Path:
     env = os.environ.get("GEGS_HOME")
     return Path(env).expanduser() if env else Path.home() / ".gegs"
-
-
-class _Closing:
-    """An observer run through a queue, with extra clean-up once the queue is drained."""
-
-    def __init__(self, observer, *after) -> None:
-        self._q = QueuedObserver(observer)
-        self._after = after
-        self._obs = observer
-
-    def __call__(self, event) -> None:
-        self._q(event)
-
-    def close(self) -> None:
-        self._q.close(timeout=120)
-        for f in self._after:
-            f()
-
-    def __repr__(self) -> str:
-        return f"_Closing({self._obs!r})"
 
 
 def _env_flag(name: str, default: bool) -> bool:
@@ -72,14 +51,14 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
                allowed_hosts: tuple[str, ...] = (), job_timeout_s: float | None = DEFAULT_MAX_SECONDS,
                demo: str | None = None, bench: tuple | list = ()) -> FastAPI:
     """The app. ``host``: where the live rerun viewer binds (the app's own address; the per-job viser
-    servers always bind 127.0.0.1 and are reached through the app, see ``app.scene_proxy``). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
+    servers always bind 127.0.0.1 and are reached through the app, see ``app.routes.scene``). ``rerun_viewer``: start the live rerun web viewer (default ``$GEGS_RERUN_VIEWER`` or on).
     ``keep_scenes``: viser scenes of finished jobs kept open (older ones are closed, their memory freed).
     ``rerun_ports``: (gRPC, web viewer) ports of the live viewer, 0 for free ones. ``demo_job``: queue a
     job on the built-in demo pair at start-up. ``announce``: the app's base URL, printed when it is ready
     (with the demo job's page). ``token``, ``allowed_hosts``: see :mod:`app.security`. ``job_timeout_s``:
     a job's wall-time limit (None: none); past it the job ends "failed" with that reason. ``demo``: which
     pair "demo" is, 'real' (the packaged ICL-NUIM scans) or 'synthetic' (default ``$GEGS_DEMO`` or 'real').
-    ``bench``: ``gegs bench --report`` folders (or results JSON files) listed at ``/bench`` (:mod:`app.bench`)."""
+    ``bench``: ``gegs bench --report`` folders (or results JSON files) listed at ``/bench`` (:mod:`app.routes.bench`)."""
     home = Path(home).expanduser() if home is not None else default_home()
     home.mkdir(parents=True, exist_ok=True)
     _clean_tmp(home)
@@ -104,13 +83,13 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
             out = []
             try:
                 scene = scenes.create(job.id)
-                out.append(_Closing(scene, lambda: scenes.finished(job.id)))
+                out.append(ClosingObserver(scene, lambda: scenes.finished(job.id)))
             except Exception:
                 log.exception("job %s: no viser scene", job.id)
             try:
                 rec = RerunRecorder(store.dir(job.id) / "recording.rrd", recording_id=job.id,
                                     grpc_uri=viewer.grpc_uri if viewer is not None and viewer.running else None)
-                out.append(_Closing(rec, rec.close, lambda: recording_check(job, rec.path)))
+                out.append(ClosingObserver(rec, rec.close, lambda: recording_check(job, rec.path)))
             except Exception:
                 log.exception("job %s: no rerun recording", job.id)
             return out
@@ -123,13 +102,9 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         lines = []
         tq = f"?token={token}" if token else ""
         if not demo_job:  # build the default pipeline (weights, warm-up) now, not at the first job
-            from app.api import with_app_defaults
-
             threading.Thread(target=_prebuild, args=(app.state.manager, with_app_defaults({})), daemon=True,
                              name="gegs-pipeline-prebuild").start()
         if demo_job:
-            from app.api import with_app_defaults
-
             job = app.state.manager.submit("demo", with_app_defaults({}))
             app.state.demo_job = job.id
             if announce:
@@ -158,7 +133,7 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
     app.state.viewer = None
     app.state.viewer_error = None if rerun_viewer else "off (--no-rerun-viewer or GEGS_RERUN_VIEWER=0)"
     app.state.token = token or None
-    app.state.open_streams = 0  # event streams being served (app.api.job_events; capped at MAX_STREAMS)
+    app.state.open_streams = 0  # event streams being served (app.routes.events.job_events; capped at MAX_STREAMS)
     app.add_middleware(RequestGuard, upload_bytes=int(max_upload_mb * (1 << 20)), token=token,
                        allowed_hosts=tuple(allowed_hosts), bind_host=host)
 
@@ -201,9 +176,8 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         msg = f"request {loc}: {first.get('msg', 'invalid')}" if first else "invalid request"
         return JSONResponse({"error": msg, "detail": [str(e) for e in errs][:10]}, status_code=422)
 
-    app.include_router(router)
-    app.include_router(scene_router)
-    app.include_router(bench_router)
+    for r in ROUTERS:
+        app.include_router(r)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/", response_class=HTMLResponse)
@@ -214,26 +188,11 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
     return app
 
 
-MIN_FREE_BYTES = 4 << 20
-
-
 def _prebuild(manager: JobManager, config: dict) -> None:
     try:
         manager.pipeline(config)
     except Exception:  # the first job will say what is wrong
         log.exception("could not build the default pipeline at start-up")
-
-
-def recording_check(job: Job, path: Path) -> None:
-    """After a job's recorder closed: a recording written while the disk was (nearly) full may be cut
-    short, and rerun's file sink reports no write error to Python, so a missing file or less than
-    ``MIN_FREE_BYTES`` free beside it marks the job's recording incomplete (``X-Recording-Complete``)."""
-    try:
-        ok = path.is_file() and path.stat().st_size > 0 and shutil.disk_usage(path.parent).free >= MIN_FREE_BYTES
-    except OSError:
-        ok = False
-    if not ok:
-        job.recording_complete = False
 
 
 def _clean_tmp(home: Path) -> None:

@@ -1,0 +1,111 @@
+"""A job's record: the :class:`Job` (status, timestamps, error, result, progress), its statuses, and
+the strict-JSON and error-line helpers every part of the job system writes with."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+import time
+import uuid
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from gegs.errors import GegsError
+from gegs.events import jsonable
+
+STATUSES = ("queued", "running", "done", "failed", "cancelled")
+ACTIVE = ("queued", "running")
+FINAL = ("done", "failed", "cancelled")
+INTERRUPTED = "interrupted"
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+class StorageError(Exception):
+    """The job's files could not be written (disk full, read-only home, ...): ``str`` is one line."""
+
+
+def new_job_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+sanitize = jsonable  # strict JSON values (NaN/Inf -> null); one converter for events and job files
+
+
+def dumps(v: Any) -> str:
+    """Strict JSON (``allow_nan=False``); the fast path skips :func:`sanitize` when it is not needed."""
+    try:
+        return json.dumps(v, allow_nan=False)
+    except (ValueError, TypeError):
+        return json.dumps(sanitize(v), allow_nan=False)
+
+
+def one_line(e: BaseException) -> str:
+    """An exception as one bounded line for a job's error and the API (ANSI colors stripped)."""
+    msg = _ANSI.sub("", str(e)).strip()  # Open3D colors its errors
+    text = f"{type(e).__name__}: {msg}" if not isinstance(e, GegsError) or not msg else msg
+    first = text.splitlines()[0] if text else type(e).__name__
+    return first[:500]
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class Job:
+    """One registration run of ``pair_id`` with ``config`` (the dict as submitted)."""
+
+    id: str
+    pair_id: str
+    config: dict[str, Any] = field(default_factory=dict)
+    status: str = "queued"
+    created: float = field(default_factory=time.time)
+    started: float | None = None
+    finished: float | None = None
+    error: str | None = None
+    result: dict[str, Any] | None = None
+    progress: int = 0  # events seen
+    recording_complete: bool | None = None  # None until final; False when the recording may be cut short
+
+    @property
+    def is_final(self) -> bool:
+        return self.status in FINAL
+
+    def to_json(self) -> dict[str, Any]:
+        return sanitize(asdict(self))
+
+    def outcome(self) -> dict[str, str]:
+        """What a job means to the user, in one place (the page shows ``label`` and ``reason``):
+        'registered' / 'not registered' (ran, but the pose is not trusted: the result's reason) for a done
+        job, else 'failed' / 'interrupted' (with the error) / 'cancelled' / 'queued' / 'running'."""
+        res = self.result if isinstance(self.result, dict) else {}
+        if self.status == "done":
+            if res.get("success"):
+                return {"label": "registered", "reason": str(res.get("reason", ""))}
+            reason = str(res.get("reason", "no trustworthy pose"))
+            fine = (self.config or {}).get("fine", {})
+            if not isinstance(fine, dict) or fine.get("enabled", True):
+                reason += "; fine stage skipped: the coarse stage found no trustworthy pose"
+            return {"label": "not registered", "reason": reason}
+        if self.status == "failed":
+            label = "interrupted" if self.error == INTERRUPTED else "failed"
+            return {"label": label, "reason": self.error or ""}
+        return {"label": self.status, "reason": self.error or ""}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Job:
+        known = {f.name for f in fields(cls)}
+        job = cls(**{k: v for k, v in d.items() if k in known})
+        if job.status not in STATUSES:
+            raise ValueError(f"unknown job status {job.status!r}")
+        return job
