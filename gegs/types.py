@@ -182,32 +182,45 @@ def cloud_from_arrays(
                          "georeferenced clouds)", expected=f"|coord| <= {max_abs_coord:g}",
                          got=f"max |coord| {max_abs:.4g}", field="xyz")
     warnings: list[str] = []
-    out_rgb = None if rgb is None else _unit_colors(np.asarray(rgb), n, label, warnings)
+    out_rgb = None if rgb is None else unit_colors(rgb, label, warnings, n=n)
     return PointCloud(xyz64.astype(np.float32), out_rgb, name, warnings)
 
 
-def _unit_colors(rgb: np.ndarray, n: int, label: str, warnings: list[str]) -> np.ndarray:
-    """Colors as float32 in [0, 1] by :data:`COLOR_RULE`."""
+def unit_colors(rgb: Any, label: str, warnings: list[str], *, n: int | None = None, field: str = "rgb",
+                nonfinite: str = "refuse") -> np.ndarray:
+    """The one color rule (:data:`COLOR_RULE`) for every way colors enter (in-memory arrays, pair files,
+    cloud files): -> float32 in [0, 1], a note in ``warnings`` when floats were read as 0-255.
+
+    ``nonfinite``: ``'refuse'`` (arrays in memory are the caller's to fix) or ``'grey'`` (a file's NaN
+    colors become 0.5 grey, noted: the position is still good). ``n``: the expected row count.
+    Raises InputError labelled ``label`` naming ``field``."""
+    rgb = np.asarray(rgb)
     if rgb.dtype.kind not in "iuf":
         raise InputError(label, "colors are not numbers", expected="float or integer colors",
-                         got=f"dtype {rgb.dtype}", field="rgb")
+                         got=f"dtype {rgb.dtype}", field=field)
+    n = rgb.shape[0] if n is None and rgb.ndim == 2 else n
     if rgb.shape != (n, 3):
         raise InputError(label, "colors do not match the positions", expected=f"shape ({n}, 3)",
-                         got=f"shape {rgb.shape}", field="rgb")
+                         got=f"shape {rgb.shape}", field=field)
     if n == 0:
         return rgb.astype(np.float32)
     c = rgb.astype(np.float64)
     bad = ~np.isfinite(c).all(axis=1)
     if bad.any():
-        raise InputError(label, "colors contain NaN/Inf", expected="finite colors",
-                         got=f"{int(bad.sum())} of {n} points non-finite", field="rgb")
-    lo, hi = float(c.min()), float(c.max())
+        if nonfinite == "refuse":
+            raise InputError(label, "colors contain NaN/Inf", expected="finite colors",
+                             got=f"{int(bad.sum())} of {n} points non-finite", field=field)
+        c[bad] = 0.5
+    good = c[~bad]
     integer = rgb.dtype.kind in "iu"
+    lo, hi = (float(good.min()), float(good.max())) if good.size else (0.5, 0.5)
     if lo < -_COLOR_TOL or hi > 255.0:
         raise InputError(label, "colors out of range", expected="0..255" if integer else "[0, 1] or 0..255",
-                         got=f"min {lo:.4g}, max {hi:.4g}", field="rgb")
+                         got=f"min {lo:.4g}, max {hi:.4g}", field=field)
     if integer or hi > 1.0 + _COLOR_TOL:
-        c /= 255.0
+        c[~bad] /= 255.0
         if not integer:
             warnings.append(f"colors read as 0-255 (max {hi:.4g} > 1): scaled by 1/255")
+    if bad.any():
+        warnings.append(f"set {int(bad.sum())} of {n} points with NaN/Inf colors to grey 0.5")
     return np.clip(c, 0.0, 1.0).astype(np.float32)

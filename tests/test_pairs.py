@@ -132,8 +132,9 @@ def test_missing_key_names_found_and_needed(tmp_path):
         ("src_xyz", np.zeros((40, 2), np.float32), ["[src_xyz]", "wrong shape", "(N, 3)", "(40, 2)"]),
         ("src_xyz", np.array(["a"] * 120).reshape(40, 3), ["[src_xyz]", "real numbers"]),
         ("tgt_rgb", np.zeros((44, 3), np.float32), ["[tgt_rgb]", "different lengths", "45 rows", "44 rows"]),
-        ("src_rgb", np.full((40, 3), 1.5, np.float32), ["[src_rgb]", "outside [0, 1]"]),
-        ("src_rgb", np.zeros((40, 3), np.int32), ["[src_rgb]", "uint8"]),
+        ("src_rgb", np.full((40, 3), 300.0, np.float32), ["[src_rgb]", "colors out of range", "0..255"]),
+        ("src_rgb", np.full((40, 3), -1, np.int32), ["[src_rgb]", "colors out of range"]),
+        ("src_rgb", np.full((40, 3), True), ["[src_rgb]", "not numbers"]),
         ("T_gt", make_T(1.2 * np.eye(3)), ["[T_gt]", "not rigid"]),
         ("T_gt", np.eye(3), ["[T_gt]", "(4, 4)"]),
         ("T_gt", np.full((4, 4), np.nan), ["[T_gt]", "NaN/Inf"]),
@@ -269,3 +270,22 @@ def test_the_demo_pair_is_the_packaged_real_scan_pair_unless_asked_for_the_synth
     assert (tmp_path / "b" / "pairs" / "demo.npz").is_file() and len(synth.src.xyz) != len(real.src.xyz)
     with pytest.raises(ValueError, match="demo must be one of"):
         PairStore(tmp_path / "c", demo="fake")
+
+
+def test_pair_colors_follow_the_one_color_rule_of_every_input(tmp_path):
+    """Issue #24: a float color array peaking at 200 was rescaled by read_cloud and gegs.register but
+    refused by load_pair. Now every way arrays enter reads it the same (COLOR_RULE: 0-255, noted)."""
+    from gegs.io import read_cloud
+    from gegs.types import cloud_from_arrays
+
+    a = _small_arrays()
+    a["src_rgb"] = (np.linspace(0, 200, a["src_xyz"].shape[0] * 3).reshape(-1, 3)).astype(np.float32)
+    pair = load_pair(_write(tmp_path, a))
+    mem = cloud_from_arrays(a["src_xyz"], a["src_rgb"], "source")
+    ply = tmp_path / "src.xyzrgb"
+    np.savetxt(ply, np.hstack([a["src_xyz"], a["src_rgb"]]))
+    f = read_cloud(ply)
+    assert np.allclose(pair.src.rgb, a["src_rgb"] / 255.0, atol=1e-6)
+    assert np.allclose(mem.rgb, pair.src.rgb) and np.allclose(f.rgb, pair.src.rgb, atol=1e-5)
+    for c in (pair.src, mem, f):
+        assert any("0-255" in w for w in c.warnings), c.warnings

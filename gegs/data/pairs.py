@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from gegs.errors import InputError
-from gegs.geometry.se3 import is_rigid
+from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
 from gegs.io import (
     DEFAULT_MAX_ABS_COORD,
     check_coordinate_range,
@@ -45,7 +45,7 @@ from gegs.io import (
     max_points_limit,
     read_npy_header,
 )
-from gegs.types import Pair, PointCloud
+from gegs.types import Pair, PointCloud, unit_colors
 
 REQUIRED_KEYS = ("src_xyz", "tgt_xyz")
 """Keys a pair file must have; ``src_rgb``/``tgt_rgb``, ``T_gt`` and ``meta`` are optional on read."""
@@ -55,7 +55,6 @@ MIN_POINTS = 16
 RIGID_TOL = 1e-3
 """Tolerance on ``R^T R = I``, ``det R = 1`` and the last row for ``T_gt`` (files print ~8 digits)."""
 GREY = 0.5
-_COLOR_TOL = 1e-6
 
 
 def _warn(cloud_warnings: list[str] | None, msg: str) -> None:
@@ -77,8 +76,9 @@ def validate_cloud_arrays(
 ) -> PointCloud:
     """Check and normalise one cloud's arrays into a :class:`PointCloud`.
 
-    ``xyz`` must be a real (N, 3) array (cast to float32). ``rgb`` (or None) must be (N, 3): floats in
-    [0, 1] (a 1e-6 overshoot is clipped) or ``uint8`` (divided by 255). Rows whose position or color is
+    ``xyz`` must be a real (N, 3) array (cast to float32). ``rgb`` (or None) must be (N, 3), read by the
+    one color rule every input follows (:data:`gegs.types.COLOR_RULE`: integers and floats above 1 are
+    0-255, floats otherwise [0, 1]; what ``read_cloud`` and ``gegs.register`` do). Rows whose position or color is
     NaN/Inf are dropped and counted in ``PointCloud.warnings`` (and a :class:`UserWarning`); fewer than
     ``min_points`` left is an error, and so is a coordinate beyond ``max_abs_coord`` metres (the check
     :func:`gegs.io.read_cloud` applies, made on the values as given, before the float32 cast could turn
@@ -105,13 +105,9 @@ def validate_cloud_arrays(
         if rgb.shape[0] != xyz.shape[0]:
             raise InputError(src, f"{xyz_field} and {rgb_field} have different lengths", field=rgb_field,
                              expected=f"{xyz.shape[0]} rows (as {xyz_field})", got=f"{rgb.shape[0]} rows")
-        if rgb.dtype == np.uint8:
-            rgb = rgb.astype(np.float32) / np.float32(255.0)
-        elif rgb.dtype.kind == "f":
-            rgb = rgb.astype(np.float32, copy=False)
-        else:
-            raise InputError(src, "colors must be floats in [0, 1] or uint8", field=rgb_field,
-                             expected="float32 in [0, 1] or uint8", got=f"dtype {rgb.dtype}")
+        if rgb.dtype.kind not in "iuf":
+            raise InputError(src, "colors are not numbers", field=rgb_field,
+                             expected="floats in [0, 1], or 0-255 (uint8 or floats above 1)", got=f"dtype {rgb.dtype}")
     finite = np.isfinite(xyz).all(axis=1)
     if rgb is not None:
         finite &= np.isfinite(rgb).all(axis=1)
@@ -127,18 +123,13 @@ def validate_cloud_arrays(
                          expected=f">= {min_points} finite points", got=xyz.shape[0])
     check_coordinate_range(xyz, src, xyz_field, max_abs_coord)
     xyz = xyz.astype(np.float32, copy=False)
-    if rgb is not None and rgb.size:
-        lo, hi = float(rgb.min()), float(rgb.max())
-        if lo < -_COLOR_TOL or hi > 1.0 + _COLOR_TOL:
-            raise InputError(src, "colors outside [0, 1]", field=rgb_field,
-                             expected="floats in [0, 1] (or uint8 0..255)", got=f"range [{lo:.6g}, {hi:.6g}]")
-        if lo < 0.0 or hi > 1.0:
-            rgb = np.clip(rgb, 0.0, 1.0)
+    if rgb is not None:  # the one color rule every way colors enter follows (gegs.types.COLOR_RULE)
+        rgb = unit_colors(rgb, src, cloud_warnings, field=rgb_field)
     return PointCloud(xyz, rgb, name=name, warnings=cloud_warnings)
 
 
 def validate_transform(T: Any, source: str | Path, field: str = "T_gt", tol: float = RIGID_TOL) -> np.ndarray:
-    """A finite rigid 4x4 as float64, or :class:`InputError` (``se3.is_rigid`` with ``tol``)."""
+    """A finite rigid 4x4 as float64, or :class:`InputError` (``se3.rigid_problem`` with ``tol``)."""
     T = np.asarray(T)
     if T.dtype.kind not in "fiu":
         raise InputError(source, "transform must be real numbers", field=field,
@@ -150,12 +141,10 @@ def validate_transform(T: Any, source: str | Path, field: str = "T_gt", tol: flo
     if not np.all(np.isfinite(T)):
         raise InputError(source, "transform has NaN/Inf entries", field=field,
                          expected="a finite rigid 4x4", got="non-finite values")
-    if not is_rigid(T, tol=tol):
-        R = T[:3, :3]
-        orth = float(np.abs(R.T @ R - np.eye(3)).max())
-        raise InputError(source, "transform is not rigid", field=field,
-                         expected=f"orthonormal R with det +1 and last row 0 0 0 1 (tol {tol:g})",
-                         got=f"max|R^T R - I| {orth:.3g}, det {np.linalg.det(R):.6g}, last row {T[3].tolist()}")
+    problem = rigid_problem(T, tol)
+    if problem is not None:
+        raise InputError(source, "transform is not rigid", field=field, expected=f"{RIGID_EXPECTED} (tol {tol:g})",
+                         got=problem)
     return T
 
 

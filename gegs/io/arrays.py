@@ -15,7 +15,7 @@ import numpy as np
 
 from gegs.errors import InputError
 from gegs.io.limits import _check_point_count, check_coordinate_range, clip_token
-from gegs.types import PointCloud
+from gegs.types import PointCloud, unit_colors
 
 POSITION_KEYS: tuple[str, ...] = ("xyz", "points", "pos")
 """Keys looked up, in order, for positions in ``.npz`` archives and ``.pth`` dicts."""
@@ -55,44 +55,13 @@ def _split_columns(a: np.ndarray, source: str, field_name: str) -> tuple[np.ndar
 
 
 def _normalize_colors(rgb: np.ndarray, source: str, warnings: list[str], field_name: str) -> np.ndarray:
-    """Turn raw colors into float32 in [0, 1]: integers / 255, floats in (1, 255] / 255 with a warning,
-    NaN/Inf colors to 0.5 grey with a warning; negative or > 255 values are refused."""
-    n = rgb.shape[0]
-    if rgb.dtype.kind == "b" or rgb.dtype.kind not in "iuf":
-        raise InputError(
-            source, "colors are not numeric", expected="integer or float colors", got=f"dtype {rgb.dtype}",
-            field=field_name,
-        )
-    if rgb.dtype.kind in "iu":
-        if n:
-            lo, hi = int(rgb.min()), int(rgb.max())
-            if lo < 0 or hi > 255:
-                raise InputError(
-                    source, "integer colors out of range", expected="0..255", got=f"{lo}..{hi}",
-                    field=field_name,
-                )
-        return (rgb.astype(np.float32) / np.float32(255.0)).astype(np.float32)
-
-    out = rgb.astype(np.float64, copy=True)
-    bad = ~np.isfinite(out).all(axis=1)
-    good = out[~bad]
-    if good.size:
-        lo, hi = float(good.min()), float(good.max())
-        if lo < 0.0 or hi > 255.0:
-            raise InputError(
-                source,
-                "colors out of range",
-                expected="[0, 1] (or 0..255)",
-                got=f"min {lo:.4g}, max {hi:.4g}",
-                field=field_name,
-            )
-        if hi > 1.0:
-            out /= 255.0
-            warnings.append(f"colors look like 0-255 values (max {hi:.4g}): scaled by 1/255")
-    if bad.any():
-        out[bad] = 0.5
-        warnings.append(f"set {int(bad.sum())} of {n} points with NaN/Inf colors to grey 0.5")
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+    """Raw colors -> float32 in [0, 1] by the one color rule (:func:`gegs.types.unit_colors`: integers /
+    255, floats in (1, 255] / 255 with a warning, negative or > 255 refused); a file's NaN/Inf colors
+    become 0.5 grey with a warning."""
+    if rgb.dtype.kind == "b":
+        raise InputError(source, "colors are not numbers", expected="integer or float colors",
+                         got=f"dtype {rgb.dtype}", field=field_name)
+    return unit_colors(rgb, source, warnings, field=field_name, nonfinite="grey")
 
 
 def _finish(
