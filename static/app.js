@@ -121,7 +121,7 @@ function landingJob(jobs) {
   return jobs.length && jobs[0].pair_id === "demo" ? jobs[0].id : null;
 }
 
-// the server's one rule for what a job means (app/jobs.py Job.outcome): registered / not registered / ...
+// the server's one rule for what a job means (app/jobs/record.py Job.outcome): registered / not registered / ...
 function outcomeOf(job) { return job.outcome || { label: job.status, reason: job.error || "" }; }
 function outcomeClass(job) { return outcomeOf(job).label.replace(/ /g, "-"); }
 

@@ -1,4 +1,4 @@
-"""The app's job system (app/jobs.py): queueing, persistence, cancellation, failures, restart, SSE waits."""
+"""The app's job system (app/jobs/): queueing, persistence, cancellation, failures, restart, SSE waits."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from app.jobs.observers import EventRecorder, Observer
 from app.jobs.pipelines import PipelineCache
 from app.jobs.record import ACTIVE, Job, one_line, sanitize
 from app.jobs.store import JobStore
-from gegs.config import RegistrationConfig
+from gegs.config import resolve
 from gegs.pipeline import Cancelled, Pipeline, check_config
 from gegs.types import Pair
 
@@ -85,7 +85,7 @@ class JobManager:
             raise RuntimeError("the job manager is shut down")
         config = dict(config or {})
         # ConfigError for bad keys/values/device/matcher; no warm-up here: the request must answer at once
-        check_config(RegistrationConfig.from_dict(config))
+        check_config(resolve(config))
         pair = self.pair_loader(pair_id)
         job = self.store.create(pair_id, config)
         self._enqueue(job, pair)

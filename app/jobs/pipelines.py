@@ -7,7 +7,7 @@ import json
 import threading
 from typing import Any
 
-from gegs.config import RegistrationConfig
+from gegs.config import resolve
 from gegs.pipeline import Pipeline
 
 
@@ -23,11 +23,12 @@ class PipelineCache:
         """The pipeline for a job config, built once (weights, warm-up) and reused by every job with
         the same config, concurrently too (runs keep their state to themselves; their observers are
         per run). The ``size`` most recently used stay built."""
-        key = json.dumps(config or {}, sort_keys=True, default=str)
+        cfg = resolve(config)  # the full config: two spellings of one config share a pipeline
+        key = json.dumps(cfg.to_dict(), sort_keys=True, default=str)
         with self._lock:
             pipe = self._pipelines.pop(key, None)
             if pipe is None:
-                pipe = Pipeline(RegistrationConfig.from_dict(config))
+                pipe = Pipeline(cfg)
             self._pipelines[key] = pipe  # most recent last
             while len(self._pipelines) > self.size:
                 self._pipelines.pop(next(iter(self._pipelines)))

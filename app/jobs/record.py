@@ -4,13 +4,10 @@ the strict-JSON and error-line helpers every part of the job system writes with.
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 import time
 import uuid
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 from gegs.errors import GegsError
@@ -48,17 +45,6 @@ def one_line(e: BaseException) -> str:
     text = f"{type(e).__name__}: {msg}" if not isinstance(e, GegsError) or not msg else msg
     first = text.splitlines()[0] if text else type(e).__name__
     return first[:500]
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass

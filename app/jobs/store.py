@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from app.jobs.record import ACTIVE, INTERRUPTED, Job, StorageError, _atomic_write, dumps, new_job_id, one_line
+from app.jobs.record import ACTIVE, INTERRUPTED, Job, StorageError, dumps, new_job_id, one_line
 from gegs.events import Event, Failed, RefineStep
+from gegs.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -117,8 +118,8 @@ class JobStore:
             result = meta.pop("result", None)
             meta["has_result"] = result is not None
             if result is not None and not (d / "result.json").is_file():
-                _atomic_write(d / "result.json", dumps(result))
-            _atomic_write(d / "job.json", dumps(meta))
+                atomic_write(d / "result.json", dumps(result))
+            atomic_write(d / "job.json", dumps(meta))
 
     def get(self, job_id: str) -> Job:
         """The job, or ``KeyError``. A finished job's result is read back from ``result.json``."""

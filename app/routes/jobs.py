@@ -27,6 +27,8 @@ def with_app_defaults(config: dict[str, Any]) -> dict[str, Any]:
     """``config`` over the app's defaults (a nested merge; what the user gave wins)."""
     from gegs.config import merge_overrides
 
+    # the job keeps the dict the user gave (over the app's defaults); gegs.config.resolve makes the run's
+    # config from it (app.jobs: the check at submit, the pipeline cache)
     return merge_overrides(APP_DEFAULTS, config) if isinstance(config, dict) else config
 
 
