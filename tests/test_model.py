@@ -198,3 +198,26 @@ def test_patch_overlaps_hand_case():
     # src patch 0: both points match in tgt patch 1 (1.0); tgt patch 1: 2 of its 3 points match in src 0
     assert o[0, 1] == pytest.approx((1.0 + 2 / 3) / 2)
     assert o[0, 0] == 0 and o[1, 0] == 0 and o[1, 1] == 0
+
+
+def test_descriptor_point_matching_is_mutual_nearest_neighbours_inside_each_patch_pair():
+    """ModelConfig.point_matching='descriptor' (the default at inference): inside each matched patch pair,
+    points pair up as mutual nearest neighbours of the training-free descriptor; padding never matches."""
+    import torch
+
+    from gegs.model.matching import descriptor_point_matches
+
+    g = torch.Generator().manual_seed(0)
+    ds = torch.nn.functional.normalize(torch.rand(12, 8, generator=g), dim=1)
+    perm = torch.tensor([3, 0, 2, 1, 5, 4, 7, 6, 9, 8, 11, 10])
+    dt = ds[perm] + 1e-3 * torch.randn(12, 8, generator=g)  # target point j is source point perm[j]
+    dt = torch.nn.functional.normalize(dt, dim=1)
+    inv = torch.argsort(perm)  # source i <-> target inv[i]
+    ps = torch.tensor([[0, 1, 2, 3, -1], [4, 5, 6, 7, 8]])
+    pt = torch.tensor([[int(inv[0]), int(inv[1]), int(inv[2]), int(inv[3]), -1],
+                       [int(inv[4]), int(inv[5]), int(inv[6]), -1, -1]])  # points 7, 8 lack a counterpart
+    grp, a, b, sim = descriptor_point_matches(ds, dt, ps, pt)
+    pairs = set(zip(a.tolist(), b.tolist()))
+    assert {(i, int(inv[i])) for i in range(7)} <= pairs  # every point with its counterpart in the patch
+    assert all(int(inv[i]) == j for i, j in pairs)  # and nothing else (point 7, 8 have none: no match)
+    assert (sim > 0.99).all() and set(grp.tolist()) == {0, 1}
