@@ -206,6 +206,9 @@ def main() -> int:
                     help="NAME=MATCHER[,dotted.key=value...] (repeatable) instead of the default fpfh + learned")
     ap.add_argument("--no-o3d", action="store_true", help="skip the Open3D row")
     ap.add_argument("--every", type=int, default=0, help="every n-th pair of each real group (--quick: 4)")
+    ap.add_argument("--frames", default="", help="A:B:S: the 7-Scenes group is frames range(A, B, S) instead of "
+                                                 "the split's (a check across splits; it chooses nothing)")
+    ap.add_argument("--bin", default="", help="keep only the pairs whose bin name contains this (e.g. 10-30%%)")
     args = ap.parse_args()
     root = shared_data_dir()
     if root is None:
@@ -224,7 +227,14 @@ def main() -> int:
     every = args.every or (4 if args.quick else 1)
     sources = []
     if "report" in groups:
-        v = list((select_pairs if args.split == "select" else report_pairs)(root, args.stride))
+        if args.frames:
+            a, b, st = (int(x) for x in args.frames.split(":"))
+            lab = f"7S {a}-{b - 1}/{st}"
+            v = list(rgbd_pairs(root / "7scenes_redkitchen" / "seq_0_499",
+                                lambda o, lab=lab: f"{lab} >=30%" if o >= 0.3 else f"{lab} 10-30%",
+                                frames=list(range(a, b, st))))
+        else:
+            v = list((select_pairs if args.split == "select" else report_pairs)(root, args.stride))
         sources += v[::every]
     if "unseen" in groups and args.split == "report":
         v = list(unseen_pairs(root))
@@ -232,6 +242,8 @@ def main() -> int:
     if "synth" in groups:
         first, label = (5000, "synth select") if args.split == "select" else (9000, "synth")
         sources += list(synthetic_pairs(3 if args.quick else args.synthetic, first, label))
+    if args.bin:
+        sources = [(b, p) for b, p in sources if args.bin in b]
     rows = []
     t0 = time.perf_counter()
     for k, (b, pair) in enumerate(sources):

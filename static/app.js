@@ -132,6 +132,7 @@ function showJobStatus(job) {
   const explain = ["not registered", "failed", "interrupted", "cancelled"].includes(o.label) && o.reason;
   $("#job-error").textContent = explain ? `${o.label}: ${o.reason}` : "";
   $("#job-cancel").disabled = !(job.status === "queued" || job.status === "running");
+  state.jobStatus = job.status; showExports();
   const final = ["done", "failed", "cancelled"].includes(job.status);
   setLink("#link-rrd", final ? `/api/jobs/${job.id}/recording.rrd` : null);
   setLink("#link-result", job.status === "done" ? `/api/jobs/${job.id}/result.json` : null);
@@ -149,7 +150,7 @@ function setLink(sel, href) {
 async function openJob(id, push) {
   if (push) history.pushState({ job: id }, "", `/?job=${encodeURIComponent(id)}`);
   if (state.source) { state.source.close(); state.source = null; }
-  state.job = id; state.losses = []; state.selectedIter = null; state.finished = false;
+  state.job = id; state.losses = []; state.selectedIter = null; state.finished = false; state.jobStatus = null;
   $("#job-empty").hidden = true; $("#job").hidden = false;
   $("#job-title").textContent = `job ${id}`;
   // nothing of the previous job may show as this one's (its badge read "registered" until the fetch came)
@@ -322,7 +323,26 @@ function renderMetrics(r) {
   });
   $("#metrics").replaceChildren(
     el("table", {}, ...rows.map(([k, v]) => el("tr", { "data-k": k }, el("td", { class: "k" }, k), el("td", {}, v)))),
-    el("pre", { id: "pose" }, T), copy);
+    el("pre", { id: "pose" }, T), copy, exportGroup(state.job));
+  showExports();
+}
+
+// the result as files (GET /api/jobs/{id}/export/{what}); shown once the API says the job is done
+const EXPORTS = [["transform.txt", "transform .txt", "the 4x4 (src -> tgt), 4 lines of 4 numbers"],
+  ["transform.npy", "transform .npy", "the 4x4 as a float64 (4, 4) numpy array"],
+  ["source_aligned.ply", "source aligned .ply", "the source cloud moved into the target's frame (binary PLY, colors)"],
+  ["merged.ply", "merged .ply", "target + aligned source in one cloud (binary PLY, colors)"],
+  ["result.json", "result .json", "the whole result"]];
+
+function exportGroup(id) {
+  return el("div", { id: "export", class: "export", hidden: "" }, el("span", { class: "k" }, "export"),
+    ...EXPORTS.map(([what, label, title]) => el("a", { href: `/api/jobs/${encodeURIComponent(id)}/export/${what}`,
+      download: `${id}_${what}`, "data-export": what, title }, label)));
+}
+
+function showExports() {
+  const g = $("#export");
+  if (g) g.hidden = state.jobStatus !== "done";
 }
 
 // -- steps of the pose history (the scene's slider, from the page: buttons never touch the camera) ------

@@ -450,3 +450,35 @@ def test_benchmark_report_opens_offline_and_a_failure_link_opens_its_job(browser
         page.screenshot(path=str(SCREENSHOTS / "bench_open_job.png"))
     assert not errors, errors
     page.close()
+
+
+def test_result_card_export_downloads_the_aligned_source(browser, done_job, tmp_path):
+    """The result card's Export group (done jobs only): the "source aligned .ply" link downloads the
+    source cloud in the target's frame, named after the job, with the source's point count (Open3D)."""
+    import open3d as o3d
+
+    base, job_id = done_job
+    n_src = next(p for p in httpx.get(base + "/api/pairs", timeout=60).json() if p["id"] == "demo")["n_src"]
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{base}/?job={job_id}")
+    page.wait_for_selector("#metrics #export:not([hidden])", timeout=60_000)
+    links = page.locator("#export a[data-export]")
+    assert [links.nth(i).get_attribute("data-export") for i in range(links.count())] == [
+        "transform.txt", "transform.npy", "source_aligned.ply", "merged.ply", "result.json"]
+    link = page.locator("#export a[data-export='source_aligned.ply']")
+    assert link.get_attribute("href") == f"/api/jobs/{job_id}/export/source_aligned.ply"
+    with page.expect_download(timeout=120_000) as info:
+        link.click()
+    download = info.value
+    assert download.failure() is None, download.failure()
+    assert download.suggested_filename == f"{job_id}_source_aligned.ply"
+    path = tmp_path / download.suggested_filename
+    download.save_as(str(path))
+    pc = o3d.io.read_point_cloud(str(path))
+    assert len(pc.points) == n_src and pc.has_colors(), (len(pc.points), n_src)
+    page.locator("#export").scroll_into_view_if_needed()
+    page.screenshot(path=str(SCREENSHOTS / "export.png"))
+    assert not errors, errors
+    page.close()

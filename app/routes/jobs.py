@@ -120,9 +120,15 @@ def job_render(name: str, request: Request, job=Depends(existing_job)):
 
 @router.get("/jobs/{job_id}/result.json")
 def job_result(job=Depends(existing_job)):
+    return result_response(job, f"gegs-{job.id}.json")
+
+
+def result_response(job, filename: str) -> JSONResponse:
+    """A done job's result as a JSON download named ``filename`` (409 for a job without one); also
+    ``GET .../export/result.json`` (:mod:`app.routes.export`)."""
     if job.status != "done" or job.result is None:
         raise HTTPException(409, f"job {job.id!r} has no result (status {job.status})")
-    return JSONResponse(job.result, headers={"Content-Disposition": f'attachment; filename="gegs-{job.id}.json"'})
+    return JSONResponse(job.result, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
 
 @router.get("/jobs/{job_id}/recording.rrd")
