@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from gegs.data.pairs import load_pair, pair_summary, save_pair
+from gegs.errors import clip_token
 from gegs.types import Pair
 
 DEMO_ID = "demo"
@@ -95,7 +96,7 @@ class PairStore:
                 s = {"name": ps["meta"].get("upload_name") or ps["name"], "n_src": ps["n_src"],
                      "n_tgt": ps["n_tgt"], "has_gt": ps["has_gt"]}
             except Exception as e:  # a bad file in --data must not break the listing
-                s = {"name": pair_id, "n_src": 0, "n_tgt": 0, "has_gt": False, "error": str(e)[:300]}
+                s = {"name": pair_id, "n_src": 0, "n_tgt": 0, "has_gt": False, "error": clip_token(str(e), 300)}
             with self._lock:
                 self._summaries[key] = s
         return {"id": pair_id, **s, "source": source}

@@ -29,6 +29,8 @@ import json
 from http.cookies import SimpleCookie
 from urllib.parse import parse_qsl, urlencode
 
+from gegs.errors import clip_token
+
 TOKEN_COOKIE = "gegs_token"
 LOOPBACK_HOSTS = frozenset({"localhost", "127.0.0.1", "::1"})
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
@@ -126,11 +128,11 @@ class RequestGuard:
 
         problem = None
         if not self._host_ok(host):
-            problem = (400, f"request refused: Host {host[:100]!r} is not this server (a DNS-rebinding guard); "
+            problem = (400, f"request refused: Host {clip_token(repr(host), 100)} is not this server (a DNS-rebinding guard); "
                             "start gegs-app with --allow-host NAME to serve that name")
         elif (kind == "websocket" or method not in SAFE_METHODS) and not self._origin_ok(origin, host, fetch_site):
             problem = (403, f"request refused: a cross-origin {'WebSocket' if kind == 'websocket' else method} "
-                            f"from {(origin or fetch_site or '?')[:100]!r}")
+                            f"from {clip_token(repr(origin or fetch_site or '?'), 100)}")
         elif path not in OPEN_PATHS and not self._token_ok(self._token_of(headers, query)):
             problem = (401, "this server needs its access token: open the URL gegs-app printed "
                             "(.../?token=...) or send 'Authorization: Bearer <token>'")

@@ -31,6 +31,22 @@ class BaselineResult:
     correspondences: tuple[np.ndarray, np.ndarray] | None = None  # fpfh_ransac on request: mutual FPFH matches
 
 
+class _Stopwatch:
+    """The wall time of a ``with`` block (``time.perf_counter``): ``seconds`` is the time since the block
+    began, read inside it, and the block's whole time after it."""
+
+    def __enter__(self) -> _Stopwatch:
+        self._start, self._end = time.perf_counter(), None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._end = time.perf_counter()
+
+    @property
+    def seconds(self) -> float:
+        return (time.perf_counter() if self._end is None else self._end) - self._start
+
+
 def _o3d_cloud(cloud: PointCloud):
     import open3d as o3d
 
@@ -60,24 +76,23 @@ def fpfh_ransac(
 
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(seed)
-    t0 = time.perf_counter()
-    s_down, s_f = _preprocess(_o3d_cloud(src), voxel)
-    t_down, t_f = _preprocess(_o3d_cloud(tgt), voxel)
-    t_feat = time.perf_counter() - t0
-    dist = voxel * 1.5
-    res = reg.registration_ransac_based_on_feature_matching(
-        s_down, t_down, s_f, t_f, True, dist,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
-        reg.RANSACConvergenceCriteria(max_iterations, confidence),
-    )
-    seconds = time.perf_counter() - t0
+    with _Stopwatch() as clock:
+        s_down, s_f = _preprocess(_o3d_cloud(src), voxel)
+        t_down, t_f = _preprocess(_o3d_cloud(tgt), voxel)
+        t_feat = clock.seconds
+        dist = voxel * 1.5
+        res = reg.registration_ransac_based_on_feature_matching(
+            s_down, t_down, s_f, t_f, True, dist,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+            reg.RANSACConvergenceCriteria(max_iterations, confidence),
+        )
     corr = None
     if with_correspondences:  # not timed: only the benchmark's inlier ratio reads them
         corr = _mutual_feature_matches(np.asarray(s_down.points), np.asarray(t_down.points),
                                        np.asarray(s_f.data).T, np.asarray(t_f.data).T)
-    return BaselineResult(np.asarray(res.transformation).copy(), seconds, float(res.fitness), float(res.inlier_rmse),
-                          "open3d_fpfh_ransac", t_feat, corr)
+    return BaselineResult(np.asarray(res.transformation).copy(), clock.seconds, float(res.fitness),
+                          float(res.inlier_rmse), "open3d_fpfh_ransac", t_feat, corr)
 
 
 def _mutual_feature_matches(sx: np.ndarray, tx: np.ndarray, sf: np.ndarray, tf: np.ndarray):
@@ -85,11 +100,13 @@ def _mutual_feature_matches(sx: np.ndarray, tx: np.ndarray, sf: np.ndarray, tf: 
     correspondences Open3D's mutual filter keeps, as (src (K, 3), tgt (K, 3))."""
     from scipy.spatial import cKDTree
 
+    from gegs.geometry.neighbors import mutual_pairs
+
     d, j = cKDTree(tf).query(sf, k=1, workers=-1)
     _, back = cKDTree(sf).query(tf, k=1, workers=-1)
-    i = np.nonzero(back[j] == np.arange(len(sf)))[0]
-    order = i[np.argsort(d[i], kind="stable")]
-    return sx[order].astype(np.float64), tx[j[order]].astype(np.float64)
+    i, j = mutual_pairs(np.arange(len(sf)), j, back.__getitem__)
+    order = np.argsort(d[i], kind="stable")
+    return sx[i[order]].astype(np.float64), tx[j[order]].astype(np.float64)
 
 
 def generalized_icp(src: PointCloud, tgt: PointCloud, init: np.ndarray, voxels: tuple[float, ...] = (0.04, 0.02, 0.01),
@@ -97,31 +114,31 @@ def generalized_icp(src: PointCloud, tgt: PointCloud, init: np.ndarray, voxels: 
     """GICP (Segal et al. 2009) from ``init``, coarse to fine, correspondences within 2 voxels. small_gicp
     when it is installed (``pip install small_gicp``; not in this machine's package index), else Open3D's
     ``registration_generalized_icp``; ``method`` says which ran."""
-    t0 = time.perf_counter()
-    T = np.asarray(init, dtype=np.float64).copy()
-    try:
-        import small_gicp  # noqa: F401
-    except ImportError:
-        small_gicp = None
-    if small_gicp is not None:  # pragma: no cover - not installable here
-        for v, it in zip(voxels, iterations):
-            r = small_gicp.align(tgt.xyz.astype(np.float64), src.xyz.astype(np.float64), T, registration_type="GICP",
-                                 downsampling_resolution=v, max_correspondence_distance=2 * v, max_iterations=it)
-            T = np.asarray(r.T_target_source)
-        return BaselineResult(T, time.perf_counter() - t0, float("nan"), float("nan"), "small_gicp")
-    import open3d as o3d
+    with _Stopwatch() as clock:
+        T = np.asarray(init, dtype=np.float64).copy()
+        try:
+            import small_gicp  # noqa: F401
+        except ImportError:
+            small_gicp = None
+        if small_gicp is not None:  # pragma: no cover - not installable here
+            for v, it in zip(voxels, iterations):
+                r = small_gicp.align(tgt.xyz.astype(np.float64), src.xyz.astype(np.float64), T,
+                                     registration_type="GICP", downsampling_resolution=v,
+                                     max_correspondence_distance=2 * v, max_iterations=it)
+                T = np.asarray(r.T_target_source)
+            return BaselineResult(T, clock.seconds, float("nan"), float("nan"), "small_gicp")
+        import open3d as o3d
 
-    reg = o3d.pipelines.registration
-    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
-    res = None
-    for v, it in zip(voxels, iterations):
-        sd, td = s.voxel_down_sample(v), t.voxel_down_sample(v)
-        res = reg.registration_generalized_icp(sd, td, 2 * v, T, reg.TransformationEstimationForGeneralizedICP(),
-                                               reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                                          max_iteration=it))
-        T = np.asarray(res.transformation).copy()
-    return BaselineResult(T, time.perf_counter() - t0, float(res.fitness), float(res.inlier_rmse),
-                          "open3d_generalized_icp")
+        reg = o3d.pipelines.registration
+        s, t = _o3d_cloud(src), _o3d_cloud(tgt)
+        res = None
+        for v, it in zip(voxels, iterations):
+            sd, td = s.voxel_down_sample(v), t.voxel_down_sample(v)
+            res = reg.registration_generalized_icp(sd, td, 2 * v, T, reg.TransformationEstimationForGeneralizedICP(),
+                                                   reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                                              max_iteration=it))
+            T = np.asarray(res.transformation).copy()
+    return BaselineResult(T, clock.seconds, float(res.fitness), float(res.inlier_rmse), "open3d_generalized_icp")
 
 
 def colored_icp(
@@ -132,21 +149,20 @@ def colored_icp(
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    t0 = time.perf_counter()
-    s, t = _o3d_cloud(src), _o3d_cloud(tgt)
-    T = np.asarray(init, dtype=np.float64).copy()
-    res = None
-    for radius, iters in zip(radii, iterations):
-        sd, td = s.voxel_down_sample(radius), t.voxel_down_sample(radius)
-        for p in (sd, td):
-            p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius * 2, max_nn=30))
-        try:
-            res = reg.registration_colored_icp(
-                sd, td, radius, T, reg.TransformationEstimationForColoredICP(),
-                reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
-            )
-        except RuntimeError:  # Open3D raises when no correspondence is within the radius: it failed
-            return BaselineResult(T, time.perf_counter() - t0, 0.0, float("inf"), "open3d_colored_icp")
-        T = np.asarray(res.transformation).copy()
-    return BaselineResult(T, time.perf_counter() - t0, float(res.fitness), float(res.inlier_rmse),
-                          "open3d_colored_icp")
+    with _Stopwatch() as clock:
+        s, t = _o3d_cloud(src), _o3d_cloud(tgt)
+        T = np.asarray(init, dtype=np.float64).copy()
+        res = None
+        for radius, iters in zip(radii, iterations):
+            sd, td = s.voxel_down_sample(radius), t.voxel_down_sample(radius)
+            for p in (sd, td):  # normals at 2 voxels: the tutorial's (the polish's too; not the fine stage's 2.5)
+                p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius * 2, max_nn=30))
+            try:
+                res = reg.registration_colored_icp(
+                    sd, td, radius, T, reg.TransformationEstimationForColoredICP(),
+                    reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
+                )
+            except RuntimeError:  # Open3D raises when no correspondence is within the radius: it failed
+                return BaselineResult(T, clock.seconds, 0.0, float("inf"), "open3d_colored_icp")
+            T = np.asarray(res.transformation).copy()
+    return BaselineResult(T, clock.seconds, float(res.fitness), float(res.inlier_rmse), "open3d_colored_icp")

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from gegs.errors import ConfigError
+from gegs.errors import ConfigError, clip_token
 
 
 def _f(default: Any, *, range: tuple[float, float] | None = None, choices: tuple | None = None, doc: str = "",
@@ -448,9 +448,9 @@ def _from_dict(cls, d: dict, prefix: str):
 
 
 def _short(v: Any, limit: int = 80) -> str:
-    """``repr(v)`` cut to ``limit`` characters: error messages echo client values, never whole."""
-    r = repr(v)
-    return r if len(r) <= limit else f"{r[:limit]}... ({len(r)} characters)"
+    """``repr(v)`` clipped (:func:`gegs.errors.clip_token`): error messages echo client values, never whole.
+    (Its count has no thousands separator, as tests/test_config.py pins: "100002 characters".)"""
+    return clip_token(repr(v), limit, grouped=False)
 
 
 def _validate(obj, prefix: str) -> None:

@@ -59,3 +59,24 @@ class InputError(GegsError):
 
 class ConfigError(GegsError):
     """A configuration value is out of its allowed range or of the wrong type."""
+
+
+def clip_token(text: object, limit: int = 60, *, grouped: bool = True) -> str:
+    """``text`` as it may be quoted in an error message: at most ``limit`` characters, then
+    ``"... (N characters)"`` (N with thousands separators unless ``grouped=False``).
+
+    The one clipping rule for everything an error message echoes (file tokens, client values, the
+    first line of another error): quoting a 900 KB token whole makes a 900 KB "one-line" message that
+    clients, logs and the regexes run over messages downstream choke on.
+    """
+    s = str(text)
+    if len(s) <= limit:
+        return s
+    return f"{s[:limit]}... ({len(s):,} characters)" if grouped else f"{s[:limit]}... ({len(s)} characters)"
+
+
+def exception_line(exc: BaseException, limit: int = 200) -> str:
+    """``exc`` as one bounded line for an error message: its first non-blank line (its type's name when
+    it has none), clipped by :func:`clip_token`."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return clip_token(lines[0] if lines else type(exc).__name__, limit)

@@ -159,11 +159,16 @@ class Finished(Event):
 
 @dataclass(frozen=True, kw_only=True)
 class Failed(Event):
-    """The run could not complete: bad input or a bug. Not for 'registered but unsure' (see Finished)."""
+    """The run could not complete: bad input, a cancellation or a bug. Not for 'registered but unsure'
+    (see Finished).
+
+    ``kind``: what the pipeline emits (``gegs.pipeline``), one of ``"cancelled"`` (a stop request),
+    ``"input"`` (bad data or config: a GegsError) and ``"internal"`` (anything else: a bug); app.jobs adds
+    ``"interrupted"`` (the server stopped mid-run). The default ``"error"`` is only for events built
+    by hand."""
 
     error: str
-    kind: str = "error"  # the pipeline's: "input" (bad data or config) | "cancelled" | "internal" (a bug);
-    #                      app.jobs adds "interrupted" (the server stopped mid-run)
+    kind: str = "error"
     stage: str = "done"
 
 

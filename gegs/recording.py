@@ -49,10 +49,22 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
-from gegs.viz import downsample_idx, gaussian_ellipsoids, line_colors  # noqa: E402,F401 (re-exported)
+from gegs.viz import downsample_idx, ellipsoid_axes, line_colors  # noqa: E402,F401 (re-exported)
 from gegs.viz import to_u8 as _u8  # noqa: E402
 
 TIMELINE = "iteration"
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions from GeGS's order (w, x, y, z; ``se3.quat_from_R``) to rerun's (x, y, z, w)."""
+    return np.asarray(q)[..., [1, 2, 3, 0]]
+
+
+def gaussian_ellipsoids(covariances: np.ndarray, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gegs.viz.ellipsoid_axes` as ``rr.Ellipsoids3D`` takes them: (half_sizes (K, 3), quaternions
+    (K, 4) xyzw)."""
+    half, q = ellipsoid_axes(covariances, sigma)
+    return half, wxyz_to_xyzw(q)
 
 log = logging.getLogger(__name__)
 

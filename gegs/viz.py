@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gegs.geometry.se3 import quat_from_R
+
 GREEN = np.array([40, 200, 60], np.uint8)
 RED = np.array([220, 40, 40], np.uint8)
 
@@ -16,18 +18,16 @@ def downsample_idx(n: int, max_points: int, seed: int = 0) -> np.ndarray | None:
     return np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
 
 
-def gaussian_ellipsoids(covariances: np.ndarray, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(K,3,3) covariances -> (half_sizes (K,3) = sigma * sqrt(eigenvalues), quaternions (K,4) xyzw)."""
-    from scipy.spatial.transform import Rotation
-
+def ellipsoid_axes(covariances: np.ndarray, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(K,3,3) covariances -> (half_sizes (K,3) = sigma * sqrt(eigenvalues), quaternions (K,4) wxyz of the
+    eigenvectors (``se3.quat_from_R``: GeGS's order; rerun's xyzw is made at its call, in ``gegs.recording``))."""
     C = np.asarray(covariances, np.float64).reshape(-1, 3, 3)
     C = 0.5 * (C + np.swapaxes(C, 1, 2))
     w, V = np.linalg.eigh(C)
     V = V.copy()
     V[np.linalg.det(V) < 0, :, 2] *= -1  # proper rotations
     half = sigma * np.sqrt(np.clip(w, 0.0, None))
-    quat = Rotation.from_matrix(V).as_quat()  # scipy: x, y, z, w (rerun's order)
-    return half.astype(np.float32), quat.astype(np.float32)
+    return half.astype(np.float32), quat_from_R(V).astype(np.float32)
 
 
 def to_u8(rgb: np.ndarray) -> np.ndarray:

@@ -6,8 +6,10 @@ import pytest
 
 from gegs.config import RegistrationConfig
 from gegs.errors import ConfigError
-from gegs.geometry.gaussians import covariance_eq4, fit_gaussians, quat_to_rotmat, rotmat_to_quat
+from gegs.geometry.gaussians import covariance_eq4, fit_gaussians
 from gegs.geometry.se3 import make_T, perturb, random_rotation
+from gegs.geometry.se3 import quat_from_R as rotmat_to_quat
+from gegs.geometry.se3 import quat_to_R as quat_to_rotmat
 from gegs.geometry.subsample import grid_subsample, partition
 from gegs.metrics import rre, rte
 from gegs.registration.estimators import kabsch, lgr, ransac
@@ -202,7 +204,7 @@ def test_eq6_and_eq8_on_a_hand_computed_three_gaussian_case():
     Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
     P3 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 1]])
     H3, a, b = literal_cross_covariance(P3, P3 @ Rz.T + [1, 2, 3], np.ones(4), np.stack([np.eye(3)] * 4))
-    from gegs.registration.gaussian_reg import _svd_solve
+    from gegs.geometry.rigid import rigid_from_cross_covariance as _svd_solve
 
     T = _svd_solve(H3, a, b)
     np.testing.assert_allclose(T[:3, :3], Rz, atol=1e-8)

@@ -114,7 +114,7 @@ class JobManager:
         job = self.store.get(job_id)
         with self._cond(job_id):
             if job.status == "queued":
-                self._finish(job, "cancelled", error="cancelled before it started")
+                self._finish_job(job, "cancelled", error="cancelled before it started")
             elif job.status == "running":
                 ev = self._cancels.get(job_id)
                 if ev is not None:
@@ -180,8 +180,8 @@ class JobManager:
         self._cond(job.id)
         self._queue.put(job.id)
 
-    def _finish(self, job: Job, status: str, *, error: str | None = None,
-                result: dict[str, Any] | None = None) -> None:
+    def _finish_job(self, job: Job, status: str, *, error: str | None = None,
+                    result: dict[str, Any] | None = None) -> None:
         """Final state change; the caller holds the job's condition."""
         lost = self._persist_errors.pop(job.id, None)
         if lost is not None and status == "done":  # its events are not all on disk: not a complete result
@@ -232,7 +232,7 @@ class JobManager:
             try:
                 self.store.save(job)
             except OSError as e:
-                self._finish(job, "failed", error=f"could not save the job: {one_line(e)}")
+                self._finish_job(job, "failed", error=f"could not save the job: {one_line(e)}")
                 return
             cond.notify_all()
         timer = None
@@ -260,16 +260,16 @@ class JobManager:
             except Cancelled:
                 with cond:
                     if cancel.reason == "cancelled":
-                        self._finish(job, "cancelled", error="cancelled")
+                        self._finish_job(job, "cancelled", error="cancelled")
                     else:  # the time limit, or events that could not be saved
-                        self._finish(job, "failed", error=cancel.reason)
+                        self._finish_job(job, "failed", error=cancel.reason)
             except Exception as e:
                 log.info("job %s failed: %s", job_id, one_line(e))
                 with cond:
-                    self._finish(job, "failed", error=one_line(e))
+                    self._finish_job(job, "failed", error=one_line(e))
             else:
                 with cond:
-                    self._finish(job, "done", result=sanitize(result.to_json()))
+                    self._finish_job(job, "done", result=sanitize(result.to_json()))
         finally:
             if timer is not None:
                 timer.cancel()

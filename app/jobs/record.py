@@ -10,7 +10,7 @@ import uuid
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from gegs.errors import GegsError
+from gegs.errors import GegsError, clip_token
 from gegs.events import jsonable
 
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
@@ -44,7 +44,7 @@ def one_line(e: BaseException) -> str:
     msg = _ANSI.sub("", str(e)).strip()  # Open3D colors its errors
     text = f"{type(e).__name__}: {msg}" if not isinstance(e, GegsError) or not msg else msg
     first = text.splitlines()[0] if text else type(e).__name__
-    return first[:500]
+    return clip_token(first, 500)
 
 
 @dataclass

@@ -15,6 +15,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from app.routes.common import END_EVENTS, existing_job, manager
+from gegs.errors import clip_token
 
 router = APIRouter(prefix="/api")
 
@@ -84,7 +85,7 @@ async def _stream_checks(request: Request, arrays: str = "full") -> str:
     """The stream's checks, run before its response starts (an error raised inside a streaming
     generator can only cut the stream, not answer 4xx/503)."""
     if arrays not in ("full", "shapes"):
-        raise HTTPException(422, f"arrays must be 'full' or 'shapes', got {arrays[:40]!r}")
+        raise HTTPException(422, f"arrays must be 'full' or 'shapes', got {clip_token(repr(arrays), 40)}")
     if request.app.state.open_streams >= MAX_STREAMS:
         raise HTTPException(503, f"too many event streams open ({MAX_STREAMS}); close some and retry")
     return arrays

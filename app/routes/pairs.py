@@ -15,8 +15,8 @@ from starlette.datastructures import UploadFile
 
 from app.routes.common import error, pair_store
 from gegs.data.pairs import load_pair
-from gegs.errors import GegsError, InputError
-from gegs.io import SUPPORTED_EXTENSIONS, clip_token, read_cloud, read_transform
+from gegs.errors import GegsError, InputError, clip_token
+from gegs.io import SUPPORTED_EXTENSIONS, read_cloud, read_transform
 from gegs.types import Pair
 
 router = APIRouter(prefix="/api")

@@ -24,6 +24,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.routes.common import existing_job
 from app.scene.layers import COLOR_KEYS
+from gegs.errors import clip_token
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api")
@@ -84,7 +85,7 @@ async def job_scene_colors(body: ColorsIn, request: Request, job=Depends(existin
     its distance to the target after the shown step; ``threshold_cm`` in [0.2, 20]); the scene's state
     then carries ``residual`` (inlier fraction, RMSE, histogram)."""
     if body.mode not in COLOR_KEYS:
-        raise HTTPException(422, f"mode must be one of {sorted(COLOR_KEYS)}, got {body.mode[:40]!r}")
+        raise HTTPException(422, f"mode must be one of {sorted(COLOR_KEYS)}, got {clip_token(repr(body.mode), 40)}")
     if body.threshold_cm is not None and not 0.2 <= body.threshold_cm <= 20:
         raise HTTPException(422, f"threshold_cm must be in [0.2, 20], got {body.threshold_cm:g}")
     scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)

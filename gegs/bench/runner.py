@@ -28,6 +28,7 @@ from gegs import metrics
 from gegs.bench.methods import GEGS_SWITCHES, METHODS, MethodRun, cached_runner, method_config, sweep
 from gegs.bench.sources import PairRef, load
 from gegs.errors import GegsError
+from gegs.files import atomic_write
 
 FORMAT = "gegs-bench/1"
 
@@ -94,11 +95,9 @@ def bench_pair(ref_d: dict[str, Any], methods: list[str], config: dict | None, s
 
 
 # ----------------------------------------------------------------------------------------- JSON
-def _atomic_write(path: Path, doc: dict) -> None:
+def _write_results(path: Path, doc: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=True))
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(doc, indent=1, allow_nan=True))
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
@@ -242,7 +241,7 @@ def run(refs: list[PairRef], methods: Iterable[str], *, json_path: str | Path, c
     def save() -> None:
         doc["rows"] = [row for pid in order if pid in done for row in done[pid]]
         doc["meta"]["updated"] = time.strftime("%Y-%m-%d %H:%M:%S")
-        _atomic_write(json_path, doc)
+        _write_results(json_path, doc)
 
     todo = [r for r in refs if r.id not in done]
     n_total, n_done = len(refs), len(refs) - len(todo)

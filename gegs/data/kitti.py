@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gegs.errors import InputError
-from gegs.geometry.se3 import is_rigid
+from gegs.errors import InputError, clip_token
+from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
 from gegs.types import Pair, PointCloud
 
 TEST_SEQUENCES = (8, 9, 10)
@@ -44,10 +44,10 @@ def _rows(path: Path, n: int, what: str) -> list[np.ndarray]:
             v = np.array([float(x) for x in line.split()], dtype=np.float64)
         except ValueError:
             raise InputError(path, f"line {ln}: not numbers", field=what, expected=f"{n} numbers",
-                             got=line[:80]) from None
+                             got=clip_token(line, 80)) from None
         if len(v) != n or not np.all(np.isfinite(v)):
             raise InputError(path, f"line {ln}: bad row", field=what, expected=f"{n} finite numbers",
-                             got=line[:80])
+                             got=clip_token(line, 80))
         out.append(v)
     return out
 
@@ -65,9 +65,10 @@ def read_poses(path: str | Path) -> np.ndarray:
         raise InputError(path, "KITTI pose file not found", expected="poses/XX.txt", got="no such file")
     P = np.array([_as4(v) for v in _rows(path, 12, "pose")])
     for k, T in enumerate(P):
-        if not is_rigid(T, tol=1e-3):
+        problem = rigid_problem(T, 1e-3)
+        if problem is not None:
             raise InputError(path, f"line {k + 1}: the pose is not a rigid transform", field="pose",
-                             expected="a rotation and a translation", got=np.round(T[:3, :3], 3).tolist())
+                             expected=f"{RIGID_EXPECTED} (tol 0.001)", got=problem)
     return P
 
 
@@ -86,7 +87,7 @@ def read_velo_to_cam(path: str | Path) -> np.ndarray:
                 v = np.array([])
             if len(v) != 12 or not np.all(np.isfinite(v)):
                 raise InputError(path, f"line {ln}: bad Tr", field="Tr", expected="12 finite numbers",
-                                 got=line[:80])
+                                 got=clip_token(line, 80))
             return _as4(v)
     raise InputError(path, "no Tr line", field="Tr", expected="a line 'Tr: 12 numbers'", got="none")
 
@@ -183,7 +184,7 @@ def read_pair_list(path: str | Path) -> list[tuple[int, int, int]]:
         parts = line.replace(",", " ").split()
         if len(parts) != 3 or not all(p.isdigit() for p in parts):
             raise InputError(path, f"line {ln}: bad pair", expected="'seq i j' (three non-negative integers)",
-                             got=line[:80])
+                             got=clip_token(line, 80))
         out.append(tuple(int(p) for p in parts))
     return out
 

@@ -25,8 +25,6 @@ guards: a point cap per cloud checked from each member's ``.npy`` header before 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 import zipfile
 import zlib
@@ -35,13 +33,13 @@ from typing import Any
 
 import numpy as np
 
-from gegs.errors import InputError
+from gegs.errors import InputError, clip_token
+from gegs.files import atomic_write
 from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
 from gegs.io import (
     DEFAULT_MAX_ABS_COORD,
     check_coordinate_range,
     check_npz_sizes,
-    clip_token,
     max_points_limit,
     read_npy_header,
 )
@@ -309,15 +307,7 @@ def save_pair(path: str | Path, pair: Pair) -> Path:
                          expected="JSON-serializable values", got=str(err)) from None
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def pair_summary(pair: Pair) -> dict[str, Any]:

@@ -41,9 +41,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from gegs.errors import InputError
+from gegs.errors import InputError, clip_token, exception_line
 from gegs.geometry.neighbors import overlap_bin, overlap_ratio, voxel_downsample
-from gegs.geometry.se3 import is_rigid
+from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
 from gegs.types import Pair, PointCloud
 
 DEPTH_MIN = 0.1
@@ -98,9 +98,9 @@ def _check_pose(T: np.ndarray, source: str | Path, what: str) -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise InputError(source, f"{what} has NaN/Inf entries (tracking lost?)",
                          expected="a finite rigid 4x4", got="non-finite values")
-    if not is_rigid(T, tol=POSE_TOL):
-        raise InputError(source, f"{what} is not rigid", expected=f"orthonormal R, det +1, last row 0 0 0 1 "
-                         f"(tol {POSE_TOL:g})", got=f"det {np.linalg.det(T[:3, :3]):.6g}, last row {T[3].tolist()}")
+    problem = rigid_problem(T, POSE_TOL)
+    if problem is not None:
+        raise InputError(source, f"{what} is not rigid", expected=f"{RIGID_EXPECTED} (tol {POSE_TOL:g})", got=problem)
     return T
 
 
@@ -130,7 +130,7 @@ def read_intrinsics_txt(path: str | Path) -> Intrinsics:
         K = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except (ValueError, OSError) as err:
         raise InputError(path, "cannot parse intrinsics", expected="a 3x3 matrix of numbers",
-                         got=str(err).splitlines()[0][:120]) from None
+                         got=exception_line(err, 120)) from None
     if K.shape != (3, 3):
         raise InputError(path, "intrinsics matrix has the wrong shape", expected="(3, 3)", got=str(K.shape))
     return _check_intrinsics(Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), path)
@@ -148,7 +148,7 @@ def read_intrinsics_json(path: str | Path) -> Intrinsics:
     m = d.get("intrinsic_matrix") if isinstance(d, dict) else None
     if not isinstance(m, list) or len(m) != 9 or not all(isinstance(v, (int, float)) for v in m):
         raise InputError(path, "bad intrinsic_matrix", field="intrinsic_matrix",
-                         expected="9 numbers (column-major 3x3)", got=repr(m)[:80])
+                         expected="9 numbers (column-major 3x3)", got=clip_token(repr(m), 80))
     return _check_intrinsics(Intrinsics(float(m[0]), float(m[4]), float(m[6]), float(m[7])), path)
 
 
@@ -296,7 +296,7 @@ class RGBDSequence:
         dataset = f"Microsoft 7-Scenes {scene}"
         if scene == "redkitchen":
             dataset += " (via andyzeng/tsdf-fusion-python, tsdf-fusion, 3dmatch-toolbox)"
-        return cls._finish(frames_dir, SEVEN_SCENES, color, depth, K, name=name, dataset=dataset,
+        return cls._from_frames(frames_dir, SEVEN_SCENES, color, depth, K, name=name, dataset=dataset,
                            warn=warn, pose_paths=poses)
 
     @classmethod
@@ -323,7 +323,7 @@ class RGBDSequence:
                 depth.pop(i, None)
         cam = folder / "camera_primesense.json"
         K = read_intrinsics_json(cam) if cam.is_file() else PRIMESENSE
-        return cls._finish(
+        return cls._from_frames(
             folder, layout, color, depth, K, name="icl_lr1", dataset=_DATASET[layout], warn=warn,
             poses={i: poses[i] for i in color},
             extra={"depth": "noisy" if layout == ICL_NOISY else "clean"},
@@ -331,8 +331,9 @@ class RGBDSequence:
         )
 
     @classmethod
-    def _finish(cls, folder, layout, color, depth, K, *, name, dataset, warn, pose_paths=None, poses=None,
-                extra=None, suffix="") -> RGBDSequence:
+    def _from_frames(cls, folder, layout, color, depth, K, *, name, dataset, warn, pose_paths=None, poses=None,
+                     extra=None, suffix="") -> RGBDSequence:
+        """The sequence of the frames found with both a color and a depth image (a layout reader's last step)."""
         frames = sorted(set(color) & set(depth))
         if not frames:
             raise InputError(folder, f"no complete RGB-D frame ({layout} layout)",
@@ -360,7 +361,7 @@ class RGBDSequence:
                 T = np.loadtxt(p, dtype=np.float64, ndmin=2)
             except (ValueError, OSError) as err:
                 raise InputError(p, "cannot parse pose", expected="a 4x4 matrix of numbers",
-                                 got=str(err).splitlines()[0][:120]) from None
+                                 got=exception_line(err, 120)) from None
             self._poses[i] = _check_pose(T, p, "camera-to-world pose")
         return self._poses[i].copy()
 

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gegs.errors import InputError
-from gegs.geometry.se3 import is_rigid
+from gegs.errors import InputError, clip_token
+from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
 from gegs.types import Pair, PointCloud
 
 _CLOUD_RE = re.compile(r"^cloud_bin_(\d+)\.npy$")
@@ -112,12 +112,12 @@ def read_log_blocks(path: str | Path, rows: int, what: str = "log file") -> list
         ln, toks = got
         if len(toks) != 3:
             raise InputError(path, f"line {ln}: bad header", expected="3 integers 'i j n'",
-                             got=f"{len(toks)} fields: {' '.join(toks)[:80]!r}")
+                             got=f"{len(toks)} fields: {clip_token(repr(' '.join(toks)), 80)}")
         try:
             head = (int(toks[0]), int(toks[1]), int(toks[2]))
         except ValueError:
             raise InputError(path, f"line {ln}: bad header", expected="3 integers 'i j n'",
-                             got=repr(" ".join(toks)[:80])) from None
+                             got=clip_token(repr(" ".join(toks)), 80)) from None
         M = np.empty((rows, rows), dtype=np.float64)
         for r in range(rows):
             got = next_line()
@@ -127,15 +127,15 @@ def read_log_blocks(path: str | Path, rows: int, what: str = "log file") -> list
             rln, rtoks = got
             if len(rtoks) != rows:
                 raise InputError(path, f"line {rln}: bad matrix row", expected=f"{rows} numbers",
-                                 got=f"{len(rtoks)} fields: {' '.join(rtoks)[:80]!r}")
+                                 got=f"{len(rtoks)} fields: {clip_token(repr(' '.join(rtoks)), 80)}")
             try:
                 M[r] = [float(t) for t in rtoks]
             except ValueError:
                 raise InputError(path, f"line {rln}: bad matrix row", expected=f"{rows} numbers",
-                                 got=repr(" ".join(rtoks)[:80])) from None
+                                 got=clip_token(repr(" ".join(rtoks)), 80)) from None
             if not np.all(np.isfinite(M[r])):
                 raise InputError(path, f"line {rln}: non-finite value in matrix row", expected="finite numbers",
-                                 got=repr(" ".join(rtoks)[:80]))
+                                 got=clip_token(repr(" ".join(rtoks)), 80))
         blocks.append((head, M, ln))
     return blocks
 
@@ -153,10 +153,10 @@ def read_gt_log(path: str | Path, check_rigid: bool = True) -> list[LogEntry]:
     path = Path(path)
     out = []
     for (i, j, n), T, ln in read_log_blocks(path, 4, "gt.log"):
-        if check_rigid and not is_rigid(T, tol=RIGID_TOL):
+        problem = rigid_problem(T, RIGID_TOL) if check_rigid else None
+        if problem is not None:
             raise InputError(path, f"line {ln}: matrix of entry '{i} {j} {n}' is not rigid",
-                             expected=f"orthonormal R, det +1, last row 0 0 0 1 (tol {RIGID_TOL:g})",
-                             got=f"det {np.linalg.det(T[:3, :3]):.6g}, last row {T[3].tolist()}")
+                             expected=f"{RIGID_EXPECTED} (tol {RIGID_TOL:g})", got=problem)
         out.append(LogEntry(i, j, n, T))
     return out
 

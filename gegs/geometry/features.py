@@ -58,7 +58,7 @@ def color_histograms(xyz: np.ndarray, rgb: np.ndarray, radius: float, bins: int,
     return out
 
 
-def describe(
+def compute_descriptors(
     xyz: np.ndarray,
     rgb: np.ndarray | None,
     voxel: float,

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gegs.geometry.se3 import quat_from_R, quat_to_R
 from gegs.geometry.subsample import Partition
 
 
@@ -48,37 +49,9 @@ class GaussianSet:
         return len(self.means)
 
 
-def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) proper rotations -> (K, 4) unit quaternions wxyz with w >= 0 (vectorized)."""
-    R = np.asarray(R, dtype=np.float64)
-    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    q = np.stack([
-        np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
-        np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
-    ], -1)
-    q[:, 1] = np.copysign(q[:, 1], R[:, 2, 1] - R[:, 1, 2])
-    q[:, 2] = np.copysign(q[:, 2], R[:, 0, 2] - R[:, 2, 0])
-    q[:, 3] = np.copysign(q[:, 3], R[:, 1, 0] - R[:, 0, 1])
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """(K, 4) wxyz -> (K, 3, 3)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
-
-
 def covariance_eq4(quats: np.ndarray, log_scales: np.ndarray, normals: np.ndarray, lam: np.ndarray | float) -> np.ndarray:
     """Eq. 4: R(q) diag(exp s) R(q)^T + lam * n n^T, batched. ``lam`` scalar or (K,)."""
-    R = quat_to_rotmat(quats)
+    R = quat_to_R(quats)
     S = np.exp(log_scales)
     cov = np.einsum("kij,kj,klj->kil", R, S, R)
     lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (len(R),))
@@ -113,7 +86,7 @@ def fit_gaussians(
     evecs[:, :, 0] *= np.sign(det)[:, None]  # proper rotation
     var = np.maximum(evals, min_scale**2)
     log_s = np.log(var)
-    quats = rotmat_to_quat(evecs)
+    quats = quat_from_R(evecs)
     normals = evecs[:, :, 0]
     lam = normal_lambda * var.mean(1) if lambda_mode == "relative" else np.full(len(var), normal_lambda)
     cov = covariance_eq4(quats, log_s, normals, lam)

@@ -7,6 +7,8 @@ shared pairs, so clouds we build match them point for point.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -44,6 +46,19 @@ def nearest(query: np.ndarray, ref: np.ndarray, tree: cKDTree | None = None) -> 
     tree = tree if tree is not None else cKDTree(np.asarray(ref, dtype=np.float64))
     d, i = tree.query(np.asarray(query, dtype=np.float64), k=1, workers=-1)
     return d, i
+
+
+def mutual_pairs(i: np.ndarray, j: np.ndarray, nearest_back: Callable[[np.ndarray], np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The mutual nearest neighbours among candidate pairs: ``j[k]`` is the nearest of ``i[k]`` in the other
+    set, and the pair is kept when ``i[k]`` is in turn the nearest of ``j[k]``.
+
+    GeGS's one mutual test, whatever "nearest" means at the caller (a KD-tree in space, the largest
+    descriptor dot product, FPFH distance): ``nearest_back(j)`` gives, per entry of ``j``, the index
+    of its nearest back in the first set. Returns the kept ``(i, j)``, in their order.
+    """
+    keep = np.asarray(nearest_back(j)) == i
+    return i[keep], j[keep]
 
 
 def overlap_fraction(a: np.ndarray, b: np.ndarray, radius: float) -> float:

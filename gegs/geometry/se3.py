@@ -65,38 +65,84 @@ def perturb(T: np.ndarray, rng: np.random.Generator, angle_deg: float, trans_m: 
     return make_T(random_rotation(rng, np.deg2rad(angle_deg)), d) @ np.asarray(T, dtype=np.float64)
 
 
+RIGID_EXPECTED = "orthonormal R with det +1 and last row 0 0 0 1"
+
+
+def rigid_problem(T: np.ndarray, tol: float = 1e-4) -> str | None:
+    """What keeps ``T`` from being a finite 4x4 proper rigid transform (orthonormal R, det +1, last row
+    0 0 0 1, each to within ``tol``), as the ``got`` text of an error; None when it is one.
+
+    The one rigidity check (:func:`is_rigid` is ``rigid_problem(T, tol) is None``); the callers raise
+    their own error with it, e.g. ``InputError(path, "... is not rigid", expected=f"{RIGID_EXPECTED}
+    (tol {tol:g})", got=problem)``. ``gegs.io.read_transform`` keeps its own, stricter per-part checks.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        return f"shape {T.shape}"
+    if not np.all(np.isfinite(T)):
+        return f"{int((~np.isfinite(T)).sum())} non-finite values"
+    R = T[:3, :3]
+    det = float(np.linalg.det(R))
+    if (np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(det - 1.0) < tol
+            and np.allclose(T[3], [0, 0, 0, 1], atol=tol)):
+        return None
+    orth = float(np.abs(R.T @ R - np.eye(3)).max())
+    return f"max|R^T R - I| {orth:.3g}, det {det:.6g}, last row {T[3].tolist()}"
+
+
 def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     """True when T is a finite 4x4 proper rigid transform (orthonormal R, det +1, last row 0 0 0 1)."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        return False
-    R = T[:3, :3]
-    return (
-        np.allclose(R.T @ R, np.eye(3), atol=tol)
-        and abs(np.linalg.det(R) - 1.0) < tol
-        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
-    )
+    return rigid_problem(T, tol) is None
 
 
 def quat_from_R(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix, w >= 0."""
+    """Unit quaternions (w, x, y, z), w >= 0, of rotation matrices: (3, 3) -> (4,), (..., 3, 3) -> (..., 4).
+
+    GeGS's one rotation -> quaternion conversion and its one order, wxyz (viser's; the Gaussians'
+    ``quats``). rerun's xyzw is made from it at the rerun call (``gegs.recording.wxyz_to_xyzw``).
+    Shepperd's method, vectorized: each matrix takes the branch of its largest of trace, R00, R11, R22,
+    so no component is found by a square root of a difference near 0 (accurate at every angle).
+    """
     R = np.asarray(R, dtype=np.float64)
-    tr = np.trace(R)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    M = R.reshape(-1, 3, 3)
+    m00, m11, m22 = M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]
+    tr = m00 + m11 + m22
+    b0 = tr > 0
+    b1 = ~b0 & (m00 > m11) & (m00 > m22)
+    b2 = ~b0 & ~b1 & (m11 > m22)
+    b3 = ~(b0 | b1 | b2)
+    q = np.empty((len(M), 4))
+    m = M[b0]
+    s = np.sqrt(m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2] + 1.0) * 2
+    q[b0] = np.stack([0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
+                      (m[:, 1, 0] - m[:, 0, 1]) / s], -1)
+    m = M[b1]
+    s = np.sqrt(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2]) * 2
+    q[b1] = np.stack([(m[:, 2, 1] - m[:, 1, 2]) / s, 0.25 * s, (m[:, 0, 1] + m[:, 1, 0]) / s,
+                      (m[:, 0, 2] + m[:, 2, 0]) / s], -1)
+    m = M[b2]
+    s = np.sqrt(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2]) * 2
+    q[b2] = np.stack([(m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 0, 1] + m[:, 1, 0]) / s, 0.25 * s,
+                      (m[:, 1, 2] + m[:, 2, 1]) / s], -1)
+    m = M[b3]
+    s = np.sqrt(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]) * 2
+    q[b3] = np.stack([(m[:, 1, 0] - m[:, 0, 1]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s,
+                      (m[:, 1, 2] + m[:, 2, 1]) / s, 0.25 * s], -1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def quat_to_R(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices of quaternions (w, x, y, z) (normalized first): (4,) -> (3, 3), (..., 4) -> (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def hat(w: np.ndarray) -> np.ndarray:

@@ -8,7 +8,6 @@ name and renamed, so a crash mid-write never leaves a torn checkpoint behind.
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ import torch
 
 from gegs.config import ModelConfig, _from_dict
 from gegs.errors import InputError
+from gegs.files import atomic_write
 
 SHIPPED = Path(__file__).resolve().parent.parent / "weights" / "gegs_lite.pt"
 
@@ -23,10 +23,7 @@ SHIPPED = Path(__file__).resolve().parent.parent / "weights" / "gegs_lite.pt"
 def save(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda f: torch.save(payload, f))
 
 
 # What a checkpoint written before a ModelConfig field existed was trained with: a field missing from

@@ -143,7 +143,7 @@ def color_vector(rgb: np.ndarray, space: str, hue_encoding: str = "circular") ->
 
 
 def descriptor(fpfh: np.ndarray, chist: np.ndarray, color_weight: float = 0.6) -> np.ndarray:
-    """The training-free matcher's point descriptor from its parts (``features.describe``): unit
+    """The training-free matcher's point descriptor from its parts (``features.compute_descriptors``): unit
     [FPFH, color_weight * histogram]; grey clouds (zero histograms) give FPFH alone."""
     d = np.concatenate([fpfh, color_weight * chist], 1)
     return (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-8)).astype(np.float32)
@@ -151,9 +151,9 @@ def descriptor(fpfh: np.ndarray, chist: np.ndarray, color_weight: float = 0.6) -
 
 def scan_features(sc, *, point_voxel: float, patch_size: int) -> ScanFeatures:
     """``sc``: a SuperpointCloud. FPFH radii follow the training-free matcher (2 and 5 voxels)."""
-    from gegs.geometry.features import describe
+    from gegs.geometry.features import compute_descriptors
 
-    d = describe(sc.xyz, sc.rgb, voxel=point_voxel, color_bins=0)
+    d = compute_descriptors(sc.xyz, sc.rgb, voxel=point_voxel, color_bins=0)
     part = partition(d.xyz, sc.superpoints, patch_size)
     g = sc.gaussians
     return ScanFeatures(

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gegs.geometry.rigid import kabsch, kabsch_batched
 from gegs.geometry.se3 import apply
 
 
@@ -35,33 +36,6 @@ class Estimate:
     method: str
     n_hypotheses: int
     overlap: float | None = None  # the verifier's score of T, when one was used
-
-
-def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Weighted least-squares rigid transform mapping P (N, 3) onto Q (N, 3) (eq. 1 solved by SVD)."""
-    return kabsch_batched(P[None], Q[None], None if w is None else w[None])[0]
-
-
-def kabsch_batched(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Batched weighted Kabsch: P, Q (B, N, 3), w (B, N) -> (B, 4, 4)."""
-    P = np.asarray(P, dtype=np.float64)
-    Q = np.asarray(Q, dtype=np.float64)
-    if w is None:
-        w = np.ones(P.shape[:2])
-    w = np.asarray(w, dtype=np.float64)
-    ws = np.maximum(w.sum(1, keepdims=True), 1e-12)
-    cp = (P * w[..., None]).sum(1) / ws
-    cq = (Q * w[..., None]).sum(1) / ws
-    H = np.einsum("bn,bni,bnj->bij", w, P - cp[:, None], Q - cq[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
-    D = np.tile(np.eye(3), (len(P), 1, 1))
-    D[:, 2, 2] = d
-    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)  # V D U^T
-    T = np.tile(np.eye(4), (len(P), 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = cq - np.einsum("bij,bj->bi", R, cp)
-    return T
 
 
 def residuals(T: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -85,7 +59,8 @@ def refine_on_inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, w: np.ndarray
     return T
 
 
-def _finish(T, P, Q, tau, method, n_hyp) -> Estimate:
+def _scored_estimate(T, P, Q, tau, method, n_hyp) -> Estimate:
+    """The :class:`Estimate` of the chosen ``T``: its inliers among the correspondences."""
     inl = residuals(T, P, Q) < tau
     n = int(inl.sum())
     return Estimate(T, inl, n, n / max(len(P), 1), method, n_hyp)
@@ -114,7 +89,7 @@ def lgr(
     keep = (counts >= 3) & (groups >= 0)  # group -1: correspondences that belong to no patch pair
     if not keep.any() and seeds == 0:
         T = kabsch(P, Q, w)
-        return _finish(refine_on_inliers(T, P, Q, w, tau, rounds), P, Q, tau, "lgr", 1)
+        return _scored_estimate(refine_on_inliers(T, P, Q, w, tau, rounds), P, Q, tau, "lgr", 1)
     # pad local correspondence sets to (G, L) and solve them all at once
     G, L = len(groups), int(counts.max())
     order = np.argsort(inv, kind="stable")
@@ -156,7 +131,7 @@ def _select(Ts, P, Q, w, tau, rounds, verify, method, agreement_weight: float = 
         refined[keep_seed] = Ts[cand[keep_seed]]
         r_rank = np.maximum(r_rank, rank[cand])
     best = refined[int(np.argmax(r_rank))]
-    est = _finish(best, P, Q, tau, method, len(Ts))
+    est = _scored_estimate(best, P, Q, tau, method, len(Ts))
     if verify is not None:
         est.overlap = float(verify(best))
     return est

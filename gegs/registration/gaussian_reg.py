@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gegs.geometry.gaussians import GaussianSet
+from gegs.geometry.rigid import kabsch, rigid_from_cross_covariance
 from gegs.geometry.se3 import rotation_angle, so3_exp
 
 
@@ -70,25 +71,6 @@ def literal_cross_covariance(P: np.ndarray, Q: np.ndarray, w: np.ndarray, St: np
     cq = (w[:, None] * Q).sum(0) / ws
     Sinv = np.linalg.inv(St + 1e-9 * np.eye(3))
     return np.einsum("n,nij,nj,nk->ik", w, Sinv, P - cp, Q - cq), cp, cq
-
-
-def _weighted_kabsch(P, Q, w):
-    ws = max(w.sum(), 1e-12)
-    cp = (w[:, None] * P).sum(0) / ws
-    cq = (w[:, None] * Q).sum(0) / ws
-    H = (w[:, None, None] * np.einsum("ni,nj->nij", P - cp, Q - cq)).sum(0)
-    return _svd_solve(H, cp, cq)
-
-
-def _svd_solve(H, cp, cq):
-    U, _, Vt = np.linalg.svd(H)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ D @ U.T  # eq. 9: R* = V U^T (with the reflection fix)
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cq - R @ cp
-    return T
 
 
 def gaussian_registration(
@@ -142,9 +124,9 @@ def gaussian_registration(
         P, Q = mu_s[ii], mu_t[jj[ii, cc]]
         St = S_t[jj[ii, cc]]
         if weighting == "isotropic":
-            T_new = _weighted_kabsch(P, Q, w * 3.0 / np.maximum(np.trace(St, axis1=1, axis2=2), 1e-12))
+            T_new = kabsch(P, Q, w * 3.0 / np.maximum(np.trace(St, axis1=1, axis2=2), 1e-12))
         elif weighting == "literal":
-            T_new = _svd_solve(*literal_cross_covariance(P, Q, w, St))
+            T_new = rigid_from_cross_covariance(*literal_cross_covariance(P, Q, w, St))  # eq. 9
         elif weighting == "gicp":
             T_new = _gicp_step(T, P, Q, S_s[ii], St, w)
         else:

@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from gegs.geometry.features import DescribedCloud
+from gegs.geometry.neighbors import mutual_pairs
 from gegs.geometry.subsample import partition
 
 
@@ -137,11 +138,8 @@ def mutual_nn_matches(src: DescribedCloud, tgt: DescribedCloud, chunk: int = 409
             out[s0:s0 + chunk] = (x[s0:s0 + chunk] @ y.T).argmax(1)
         return out
 
-    j = argmax_rows(a, b)
     i_back = argmax_rows(b, a)
-    i = np.arange(len(a))
-    keep = i_back[j] == i
-    i, j = i[keep], j[keep]
+    i, j = mutual_pairs(np.arange(len(a)), argmax_rows(a, b), i_back.__getitem__)
     return i, j, np.einsum("nd,nd->n", a[i], b[j])
 
 
@@ -170,14 +168,14 @@ class FPFHMatcher:
 
     def match(self, src, tgt) -> tuple[Matches, DescribedCloud, DescribedCloud]:
         """Matches and the descriptor-level clouds the match indices refer to."""
-        from gegs.geometry.features import describe
+        from gegs.geometry.features import compute_descriptors
 
         c = self.cfg
         use_color = src.has_color and tgt.has_color
         kw = dict(voxel=c.voxel, normal_radius=c.normal_radius, feature_radius=c.feature_radius,
                   color_bins=c.color_bins if use_color else 0, color_weight=c.color_weight)
-        ds = describe(src.xyz, src.rgb if use_color else None, **kw)
-        dt = describe(tgt.xyz, tgt.rgb if use_color else None, **kw)
+        ds = compute_descriptors(src.xyz, src.rgb if use_color else None, **kw)
+        dt = compute_descriptors(tgt.xyz, tgt.rgb if use_color else None, **kw)
         m = match_superpoints(ds, dt, src.superpoints, tgt.superpoints, top_k=c.superpoint_top_k,
                               max_matches=c.max_superpoint_matches, temperature=c.dual_softmax_temperature)
         if c.global_matches:

@@ -75,7 +75,9 @@ def colored_icp_polish(src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.nda
         p.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(c, np.float64), 0, 1))
         clouds.append(p)
     # colored ICP's residuals (point-to-plane and the color gradient on the tangent plane) use the
-    # target's normals only; the source's would cost as much again for nothing
+    # target's normals only; the source's would cost as much again for nothing. 2 voxels: Open3D's
+    # colored-ICP recipe (its tutorial, and gegs.baselines), deliberately not the fine levels' 2.5
+    # (gegs.registration.fine.levels.NORMAL_RADIUS)
     tgt_normals = estimate_normals(tx, 2 * voxel)
     clouds[1].normals = o3d.utility.Vector3dVector(tgt_normals)
     try:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from gegs.config import RegistrationConfig
+from gegs.files import atomic_write
 from gegs.model.inputs import ScanFeatures
 from gegs.types import PointCloud
 
@@ -75,9 +76,7 @@ class ScanSet:
             d["A"] = self.A
         for k, s in enumerate(self.scans):
             d.update(s.to_npz_dict(f"s{k}_"))
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **d)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: np.savez(f, **d))
 
     @classmethod
     def load(cls, path: Path) -> ScanSet:

@@ -10,7 +10,7 @@ from gegs.data.synthetic.config import Intrinsics, SynthConfig
 from gegs.data.synthetic.scene import Scene
 from gegs.errors import ConfigError
 from gegs.geometry.neighbors import voxel_downsample
-from gegs.geometry.se3 import is_rigid
+from gegs.geometry.se3 import rigid_problem
 from gegs.types import PointCloud
 
 
@@ -53,8 +53,9 @@ def scan(
     intr = _as_intrinsics(intrinsics, config)
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     P = np.asarray(cam_to_world, dtype=np.float64)
-    if not is_rigid(P):
-        raise ConfigError("scan: cam_to_world must be a 4x4 rigid transform")
+    problem = rigid_problem(P)
+    if problem is not None:
+        raise ConfigError(f"scan: cam_to_world must be a 4x4 rigid transform ({problem})")
     d_cam = intr.ray_dirs()
     d_world = d_cam @ P[:3, :3].T
     origins = np.broadcast_to(P[:3, 3], d_world.shape)

@@ -32,7 +32,7 @@ The modules, one job each (the readings of the paper's gaps are in each one's do
 ``objective``          ``L_total`` (eq. 11) and its normal equations at a pose, remembered per pose
 ``solvers``            one level of Levenberg-Marquardt or of Adam
 ``conditioning``       the degeneracy test behind ``photometric='auto'``
-``recorder``           renders of every iteration from fixed views, for the viewers
+``view_renderer``      renders of every iteration from fixed views, for the viewers
 ``orchestrate``        :func:`refine`: the levels in order, and the keep-the-start rule
 =====================  ==========================================================================
 
@@ -40,7 +40,8 @@ The typed records (:class:`FineIteration`, :class:`FineResult`) stay in
 :mod:`gegs.registration.fine_records`: the pipeline imports them on the FPFH-only path, and importing a
 module of this package would import torch and the rasterizer.
 
-Every name below was importable from the single-module ``gegs.registration.fine`` and still is.
+Every name below was importable from the single-module ``gegs.registration.fine`` and still is, but
+``Recorder`` (it recorded nothing), now :class:`ViewRenderer`.
 """
 
 # the names with a leading underscore are package-private helpers, still reachable as ``fine._name`` as
@@ -60,14 +61,14 @@ from gegs.registration.fine.photometric import (  # noqa: F401
     photometric_gradient_autograd,
     photometric_terms,
 )
-from gegs.registration.fine.recorder import Recorder
 from gegs.registration.fine.render import _near_target, _photo_color, _render, target_render  # noqa: F401
 from gegs.registration.fine.solvers import adam_level, lm_level
 from gegs.registration.fine.solvers import adam_steps as _adam_level  # noqa: F401
+from gegs.registration.fine.view_renderer import ViewRenderer
 from gegs.registration.fine_records import FineIteration, FineResult
 
 __all__ = [
-    "FineIteration", "FineRefiner", "FineResult", "Level", "Recorder", "adam_level", "build_levels", "degeneracy", "exposure",
+    "FineIteration", "FineRefiner", "FineResult", "Level", "ViewRenderer", "adam_level", "build_levels", "degeneracy", "exposure",
     "geometric_terms", "lm_level", "photometric_gradient_autograd", "photometric_normal_equations",
     "photometric_terms", "point_gaussians", "refine", "target_render",
 ]

@@ -15,7 +15,7 @@ from gegs.geometry.neighbors import estimate_normals
 from gegs.geometry.se3 import apply
 from gegs.geometry.subsample import grid_subsample
 from gegs.registration.fine.geometric import geometric_terms
-from gegs.registration.fine.levels import Level
+from gegs.registration.fine.levels import NORMAL_RADIUS, Level
 
 
 def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineConfig, voxel: float = 0.04) -> float:
@@ -24,7 +24,7 @@ def degeneracy(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, s: FineC
     units). A plane leaves three directions free (ratio ~1e-6); rooms measure >= 8e-4 here."""
     sx, _, _ = grid_subsample(src_xyz, None, voxel)
     tx, _, _ = grid_subsample(tgt_xyz, None, voxel)
-    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), estimate_normals(tx, 2.5 * voxel), cKDTree(sx),
+    lv = Level(voxel, sx.astype(np.float64), tx.astype(np.float64), estimate_normals(tx, NORMAL_RADIUS * voxel), cKDTree(sx),
                cKDTree(tx), None, None, 0.0)
     _, H, _, n = geometric_terms(lv, T, s, 3 * voxel, False)
     if n < 10:

@@ -10,26 +10,30 @@ from __future__ import annotations
 import numpy as np
 
 from gegs.config import FineConfig
+from gegs.geometry.neighbors import mutual_pairs
 from gegs.geometry.se3 import apply
 from gegs.registration.fine.levels import Level
 
 
-def geometric_terms(lv: Level, T: np.ndarray, s: FineConfig, gate: float | None = None, mutual: bool = True):
-    """Point-to-plane on (mutual) nearest neighbours within ``gate`` m: (loss, H (6,6), g (6,), n_pairs)."""
+def nearest_pairs(lv: Level, T: np.ndarray, gate: float, mutual: bool, min_pairs: int = 0):
+    """The level's correspondences at pose T: each source point (moved by T) and its nearest target point
+    within ``gate`` m, with ``mutual`` only the pairs whose target point has that source point as its
+    own nearest (searched in the source frame, on the level's source tree). Returns (x (N, 3) the moved
+    source, i, j); the mutual test is skipped when fewer than ``min_pairs`` pairs are within the gate."""
     R, t = T[:3, :3], T[:3, 3]
     x = apply(T, lv.src_xyz)
-    gate = s.gate * lv.voxel if gate is None else gate
     d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
-    ok = np.isfinite(d)
-    i = np.nonzero(ok)[0]
-    j = j[ok]
-    if len(i) < 10:
-        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
-    if mutual:
-        back = (lv.tgt_xyz[j] - t) @ R  # target points in the source frame
-        _, ib = lv.src_tree.query(back, k=1, workers=-1)
-        keep = ib == i
-        i, j = i[keep], j[keep]
+    i = np.nonzero(np.isfinite(d))[0]
+    j = j[i]
+    if mutual and len(i) >= max(min_pairs, 1):
+        i, j = mutual_pairs(i, j, lambda jj: lv.src_tree.query((lv.tgt_xyz[jj] - t) @ R, k=1, workers=-1)[1])
+    return x, i, j
+
+
+def geometric_terms(lv: Level, T: np.ndarray, s: FineConfig, gate: float | None = None, mutual: bool = True):
+    """Point-to-plane on (mutual) nearest neighbours within ``gate`` m: (loss, H (6,6), g (6,), n_pairs)."""
+    gate = s.gate * lv.voxel if gate is None else gate
+    x, i, j = nearest_pairs(lv, T, gate, mutual, min_pairs=10)
     if len(i) < 10:
         return 0.0, np.zeros((6, 6)), np.zeros(6), 0
     xs, q, n = x[i], lv.tgt_xyz[j], lv.tgt_normals[j]

@@ -19,6 +19,13 @@ from gegs.geometry.gaussians import GaussianSet
 from gegs.geometry.neighbors import estimate_normals
 from gegs.geometry.subsample import grid_subsample
 
+NORMAL_RADIUS = 2.5
+"""The fine stage's normals (its point-to-plane term, its flat render Gaussians, its degeneracy test and
+the viewers' renders) are estimated within 2.5 voxels of the level they are for. A different concern
+from the 2 voxels of Open3D's recipes, which the colored-ICP polish (``registration/polish.py``), the
+Open3D baselines and the FPFH descriptors follow so that they run as Open3D's tutorials do; the fine
+levels' numbers (tests, benchmarks) are measured with 2.5."""
+
 
 @dataclass
 class Level:
@@ -58,7 +65,7 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
         tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
         if len(sx) > s.max_geo_points:  # a deterministic subset keeps the geometric term's cost bounded
             sx = sx[np.random.default_rng(k).choice(len(sx), s.max_geo_points, replace=False)]
-        tn = estimate_normals(tx, 2.5 * v)
+        tn = estimate_normals(tx, NORMAL_RADIUS * v)
         rv = max(v, s.render_voxel_min)
         g_src = g_tgt = None
         sigma = 0.6 * rv
@@ -72,8 +79,8 @@ def build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s: FineConfig,
         elif wants_photo:
             rsx, rsc, _ = grid_subsample(src_xyz, src_rgb, rv)
             rtx, rtc, _ = (tx, tc, None) if rv == v else grid_subsample(tgt_xyz, tgt_rgb, rv)
-            rtn = tn if rv == v else estimate_normals(rtx, 2.5 * rv)
-            g_src = point_gaussians(rsx, rsc, estimate_normals(rsx, 2.5 * rv), rv)
+            rtn = tn if rv == v else estimate_normals(rtx, NORMAL_RADIUS * rv)
+            g_src = point_gaussians(rsx, rsc, estimate_normals(rsx, NORMAL_RADIUS * rv), rv)
             g_tgt = point_gaussians(rtx, rtc, rtn, rv)
         levels.append(Level(v, sx.astype(np.float64), tx.astype(np.float64), tn, cKDTree(sx), cKDTree(tx), g_src, g_tgt,
                             sigma))

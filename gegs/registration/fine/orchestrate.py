@@ -27,9 +27,9 @@ from gegs.geometry.se3 import apply
 from gegs.registration.fine.conditioning import degeneracy
 from gegs.registration.fine.levels import build_levels
 from gegs.registration.fine.objective import _evaluate, _memo
-from gegs.registration.fine.recorder import Recorder
 from gegs.registration.fine.render import _near_target, target_render
 from gegs.registration.fine.solvers import adam_level, lm_level
+from gegs.registration.fine.view_renderer import ViewRenderer
 from gegs.registration.fine_records import FineIteration, FineResult
 from gegs.render.cameras import overlap_points, overlap_views
 
@@ -56,9 +56,9 @@ def refine(
         photo = res.degeneracy < s.degenerate_ratio
     res.photometric = photo
     levels = build_levels(src_xyz, src_rgb, tgt_xyz, tgt_rgb, s, superpoints, photo=photo)
-    recorder = Recorder(src_xyz, src_rgb, tgt_xyz, tgt_rgb, T, s) if s.record_renders and on_step else None
-    if recorder is not None and on_views is not None:
-        on_views(recorder.views)  # the fixed cameras of the renders attached to every step
+    renderer = ViewRenderer(src_xyz, src_rgb, tgt_xyz, tgt_rgb, T, s) if s.record_renders and on_step else None
+    if renderer is not None and on_views is not None:
+        on_views(renderer.views)  # the fixed cameras of the renders attached to every step
     it_global = 0
     judges: list[Callable[[np.ndarray], float]] = []
     for li, (lv, n_it) in enumerate(zip(levels, s.iterations, strict=True)):
@@ -86,7 +86,7 @@ def refine(
                                 n_geo=int(e["n_geo"]), n_pix=int(e.get("n_pix", 0)), step=step)
             res.iterations.append(rec)
             if on_step is not None:
-                on_step(rec, recorder(T_it) if recorder is not None else None)
+                on_step(rec, renderer(T_it) if renderer is not None else None)
 
         if s.solver == "adam":
             out = adam_level(lv, views, tgt_render, gate, mutual, s, T, n_it * s.adam_steps_per_iteration, evaluate,

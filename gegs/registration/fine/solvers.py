@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from gegs.config import FineConfig
-from gegs.geometry.se3 import apply, rotation_angle, se3_exp
+from gegs.geometry.se3 import rotation_angle, se3_exp
+from gegs.registration.fine.geometric import nearest_pairs
 from gegs.registration.fine.levels import Level
 from gegs.registration.fine.photometric import _photo_loss_torch, _photo_weights, _twist_matrix
 from gegs.render.cameras import Views
@@ -103,15 +104,7 @@ def adam_steps(lv: Level, views: Views | None, tgt_render, gate: float, mutual: 
             return
         with torch.no_grad():
             T_cur = (torch.linalg.matrix_exp(_twist_matrix(xi)) @ T_base).numpy()
-        # fixed correspondences for this step
-        R, t = T_cur[:3, :3], T_cur[:3, 3]
-        x = apply(T_cur, lv.src_xyz)
-        d, j = lv.tgt_tree.query(x, k=1, distance_upper_bound=gate, workers=-1)
-        i = np.nonzero(np.isfinite(d))[0]
-        j = j[i]
-        if mutual and len(i):
-            _, ib = lv.src_tree.query((lv.tgt_xyz[j] - t) @ R, k=1, workers=-1)
-            i, j = i[ib == i], j[ib == i]
+        _, i, j = nearest_pairs(lv, T_cur, gate, mutual)  # fixed correspondences for this step
         opt.zero_grad()
         Tt = torch.linalg.matrix_exp(_twist_matrix(xi)) @ T_base
         lg = torch.zeros((), dtype=torch.float64)

@@ -8,13 +8,14 @@ from scipy.spatial import cKDTree
 from gegs.config import FineConfig
 from gegs.geometry.neighbors import estimate_normals
 from gegs.geometry.subsample import grid_subsample
-from gegs.registration.fine.levels import point_gaussians
+from gegs.registration.fine.levels import NORMAL_RADIUS, point_gaussians
 from gegs.registration.fine.render import _render
 from gegs.render.cameras import overlap_points, overlap_views
 
 
-class Recorder:
-    """Renders of every iteration for the viewers: the source (moved by the iteration's pose, colors
+class ViewRenderer:
+    """Renders of every iteration for the viewers (it records nothing: ``refine`` hands what it renders
+    to ``on_step``): the source (moved by the iteration's pose, colors
     as rendered) and the target, from fixed views chosen once at the start pose, so a viewer can step
     through iterations with the cameras held still. Built only when renders are requested."""
 
@@ -22,8 +23,8 @@ class Recorder:
         v = max(s.render_voxel_min, s.levels[-1])
         sx, sc, _ = grid_subsample(src_xyz, src_rgb, v)
         tx, tc, _ = grid_subsample(tgt_xyz, tgt_rgb, v)
-        tn = estimate_normals(tx, 2.5 * v)
-        self.gs_src = point_gaussians(sx, sc, estimate_normals(sx, 2.5 * v), v)
+        tn = estimate_normals(tx, NORMAL_RADIUS * v)
+        self.gs_src = point_gaussians(sx, sc, estimate_normals(sx, NORMAL_RADIUS * v), v)
         self.gs_tgt = point_gaussians(tx, tc, tn, v)
         x = sx.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]
         tree = cKDTree(tx)
