@@ -42,9 +42,16 @@ def pair_dir(tmp_path_factory) -> Path:
 
 
 def _key(rows):
-    """What must not depend on the executor: everything but the seconds."""
-    return [(r["pair"], r["method"], r.get("error"), np.round(r.get("T", np.eye(4)), 9).tolist(), r.get("ir"),
-             r.get("pir"), r.get("success")) for r in rows]
+    """What must not depend on the executor: everything but the seconds (poses: see :func:`_same`)."""
+    return [(r["pair"], r["method"], r.get("error"), r.get("ir"), r.get("pir"), r.get("success")) for r in rows]
+
+
+def _same(a, b) -> bool:
+    """Equal rows, poses to 1e-8 (m, rotation entries): a worker runs torch on 1 thread, the serial run on 2,
+    and float32 sums in another order move a pose by ~1e-10, which a comparison rounded to 9 decimals
+    caught whenever an entry sat at a rounding boundary."""
+    return _key(a) == _key(b) and all(np.allclose(r.get("T", np.eye(4)), q.get("T", np.eye(4)), rtol=0, atol=1e-8)
+                                      for r, q in zip(a, b))
 
 
 # ------------------------------------------------------------------------------------------ sources
@@ -172,14 +179,14 @@ def test_serial_run_computes_every_metric_and_resumes_without_redoing_pairs(seri
     assert R.load_results(out)["rows"] == json.loads(json.dumps(rows))
     again = _Counting()
     doc2 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=again)
-    assert again.ran == [] and _key(doc2["rows"]) == _key(rows)
+    assert again.ran == [] and _same(doc2["rows"], rows)
     # an interrupted run (two pairs saved) redoes only the rest
     d = R.load_results(out)
     d["rows"] = [r for r in d["rows"] if r["pair"] in (refs[0].id, refs[1].id)]
     out.write_text(json.dumps(d))
     part = _Counting()
     doc3 = R.run(refs, FAST, json_path=out, samples=[1000, 250], execute=part)
-    assert part.ran == [refs[2].id, refs[3].id] and _key(doc3["rows"]) == _key(rows)
+    assert part.ran == [refs[2].id, refs[3].id] and _same(doc3["rows"], rows)
     with pytest.raises(GegsError, match="other methods, config or samples"):
         R.run(refs, ["gegs_coarse"], json_path=out, samples=[1000, 250], execute=R._Serial())
 
@@ -217,7 +224,7 @@ def test_process_pool_gives_the_serial_numbers_and_retries_a_pair_whose_worker_d
     _, _, doc = serial_run
     doc2, crashed = pool_run
     assert crashed.exists()  # the worker did die on that pair
-    assert not [r for r in doc2["rows"] if r["error"]] and _key(doc2["rows"]) == _key(doc["rows"])
+    assert not [r for r in doc2["rows"] if r["error"]] and _same(doc2["rows"], doc["rows"])
 
 
 @pytest.mark.slow
@@ -258,7 +265,7 @@ def test_ray_gives_the_process_pool_numbers_and_survives_a_killed_worker(pair_di
         ray.shutdown()
     assert rc == 0 and killed, "no Ray worker was seen running a pair"
     doc = R.load_results(out)
-    assert not [r for r in doc["rows"] if r["error"]] and _key(doc["rows"]) == _key(doc_pool["rows"])
+    assert not [r for r in doc["rows"] if r["error"]] and _same(doc["rows"], doc_pool["rows"])
 
 
 # ------------------------------------------------------------------------------------- CLI, report

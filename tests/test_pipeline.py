@@ -156,16 +156,19 @@ def test_surface_residual_prefers_the_truth_and_sees_a_slide_along_a_plane():
 
 def test_thin_learned_evidence_falls_back_to_the_training_free_matcher():
     """Synthetic seed 9000 at 30% overlap: the shipped network's inliers span 14 patch pairs (the gate
-    needs 28), FPFH's 33. (Tied to the shipped weights: retraining may move this pair; then pick another
-    from benchmarks/fine_vs_colored_icp.py's set where details.matcher is 'fpfh'.)"""
+    needs 28), FPFH's 33. (Tied to the shipped weights and the network's own Sinkhorn point matching, pinned
+    here: with the default descriptor point matching this pair passes the gate. Retraining may move it; then
+    pick another from benchmarks/fine_vs_colored_icp.py's set where details.matcher is 'fpfh'.)"""
     from gegs.data.synthetic import make_pair
 
     pair = make_pair(overlap=0.3, seed=9000)
-    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}})).run(pair)
+    sink = {"point_matching": "sinkhorn"}
+    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "model": sink})).run(pair)
     assert res.success and res.details["matcher"] == "fpfh"
     assert "the learned one: inliers from too few places" in res.reason
     assert metrics.rre(res.transform, pair.T_gt) < 5 and metrics.rte(res.transform, pair.T_gt) < 0.1
-    alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False})).run(pair)
+    alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False,
+                                                   "model": sink})).run(pair)
     assert not alone.success and alone.details["matcher"] == "learned"
 
 

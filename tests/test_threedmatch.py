@@ -171,7 +171,7 @@ def test_color3dmatch_errors(tmp_path):
     with pytest.raises(InputError, match="not a readable .npy"):
         load_color3dmatch_cloud(tmp_path / "cloud_bin_1.npy")
     bad = np.random.default_rng(0).uniform(size=(100, 6))
-    bad[:, 3] *= 255
+    bad[:, 3] *= 1000  # beyond 0-255 too: the one color rule (gegs.types.COLOR_RULE) refuses it
     np.save(tmp_path / "cloud_bin_2.npy", bad)
-    with pytest.raises(InputError, match=r"rgb \(cols 3-5\).*outside \[0, 1\]"):
+    with pytest.raises(InputError, match=r"rgb \(cols 3-5\).*colors out of range"):
         load_color3dmatch_cloud(tmp_path / "cloud_bin_2.npy")

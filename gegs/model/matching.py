@@ -184,7 +184,9 @@ def descriptor_point_matches(ds: torch.Tensor, dt: torch.Tensor, ps: torch.Tenso
     (:func:`gegs.registration.matching.match_superpoints`). -> (group, src point, tgt point, cosine
     clipped to [0, 1])."""
     ms, mt = ps >= 0, pt >= 0
-    s = ds[ps.clamp(min=0)] @ dt[pt.clamp(min=0)].transpose(1, 2)  # (S, P, Q)
+    # float64: a float32 product's rounding depends on the thread count (the pose moved by ~1e-10 between
+    # 1 and 2 torch threads), and these scores weigh the estimator
+    s = ds[ps.clamp(min=0)].double() @ dt[pt.clamp(min=0)].double().transpose(1, 2)  # (S, P, Q)
     s = s.masked_fill(~(ms[:, :, None] & mt[:, None, :]), -2.0)
     best_q = s.argmax(2)
     best_p = s.argmax(1)
@@ -192,4 +194,4 @@ def descriptor_point_matches(ds: torch.Tensor, dt: torch.Tensor, ps: torch.Tenso
     ok = mutual & ms & mt.gather(1, best_q)
     g, p = ok.nonzero(as_tuple=True)
     q = best_q[g, p]
-    return g, ps[g, p], pt[g, q], s[g, p, q].clamp(0, 1)
+    return g, ps[g, p], pt[g, q], s[g, p, q].clamp(0, 1).float()
