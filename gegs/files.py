@@ -17,18 +17,19 @@ from pathlib import Path
 from typing import BinaryIO
 
 
-def atomic_write(path: str | Path, content: bytes | str | Callable[[BinaryIO], object]) -> Path:
+def atomic_write(path: str | Path, content: bytes | str | Callable[[BinaryIO], object], mode: int = 0o666) -> Path:
     """Write ``content`` to ``path`` atomically (see the module docstring) and return ``path``.
 
     Args:
         path: the target; its folder must exist.
         content: the bytes, a str (written as UTF-8), or a function that writes to the open binary file
             it is given (``lambda f: np.savez(f, **arrays)``, ``lambda f: torch.save(obj, f)``).
-    The new file has the permissions any new file gets (``0o666`` less the umask).
+        mode: the new file's permissions before the umask; ``0o600`` for what a user uploaded or a job
+            holds (the pair store and the job store), as their ``mkstemp`` writes had.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), mode)
     try:
         with os.fdopen(fd, "wb") as f:
             if callable(content):

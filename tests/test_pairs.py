@@ -289,3 +289,15 @@ def test_pair_colors_follow_the_one_color_rule_of_every_input(tmp_path):
     assert np.allclose(mem.rgb, pair.src.rgb) and np.allclose(f.rgb, pair.src.rgb, atol=1e-5)
     for c in (pair.src, mem, f):
         assert any("0-255" in w for w in c.warnings), c.warnings
+
+
+def test_saved_pairs_are_private_to_their_owner(tmp_path):
+    """A pair file may hold a user's upload: written 0600 (as the mkstemp-based write was), atomically."""
+    import os
+    import stat
+
+    path = _write(tmp_path, _small_arrays())
+    pair = load_pair(path)
+    out = save_pair(tmp_path / "again.npz", pair)
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o600
+    assert not list(tmp_path.glob(".*.tmp"))

@@ -118,8 +118,8 @@ class JobStore:
             result = meta.pop("result", None)
             meta["has_result"] = result is not None
             if result is not None and not (d / "result.json").is_file():
-                atomic_write(d / "result.json", dumps(result))
-            atomic_write(d / "job.json", dumps(meta))
+                atomic_write(d / "result.json", dumps(result), mode=0o600)
+            atomic_write(d / "job.json", dumps(meta), mode=0o600)
 
     def get(self, job_id: str) -> Job:
         """The job, or ``KeyError``. A finished job's result is read back from ``result.json``."""

@@ -307,7 +307,7 @@ def save_pair(path: str | Path, pair: Pair) -> Path:
                          expected="JSON-serializable values", got=str(err)) from None
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays), mode=0o600)  # may hold a user's upload
 
 
 def pair_summary(pair: Pair) -> dict[str, Any]:
