@@ -30,20 +30,21 @@ class _NeedsTorch(Exception):
     """The legacy stream holds torch tensors: hand it to torch's own restricted (weights_only) loader."""
 
 
-def _numpy_core_attr(name: str) -> Any:
+def _numpy_attr(submodule: str, name: str) -> Any:
+    """``numpy._core.<submodule>.<name>`` (numpy >= 2), else ``numpy.core.<submodule>.<name>``."""
     core = getattr(np, "_core", None)
-    mod = getattr(core, "multiarray", None) if core is not None else None
+    mod = getattr(core, submodule, None) if core is not None else None
     if mod is None or not hasattr(mod, name):  # numpy < 2
-        mod = np.core.multiarray
+        mod = getattr(np.core, submodule)
     return getattr(mod, name)
+
+
+def _numpy_core_attr(name: str) -> Any:
+    return _numpy_attr("multiarray", name)
 
 
 def _numpy_numeric_attr(name: str) -> Any:
-    core = getattr(np, "_core", None)
-    mod = getattr(core, "numeric", None) if core is not None else None
-    if mod is None or not hasattr(mod, name):  # numpy < 2
-        mod = np.core.numeric
-    return getattr(mod, name)
+    return _numpy_attr("numeric", name)
 
 
 _SAFE_GLOBALS: dict[tuple[str, str], Any] = {}

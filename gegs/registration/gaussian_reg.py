@@ -26,7 +26,7 @@ Readings of the gaps (each with its alternative behind a config flag):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -184,9 +184,7 @@ class GaussianRefinement:
 
     def details(self) -> dict:
         """The JSON block ``result.details['gaussian_registration']``."""
-        return {"iterations": self.iterations, "converged": self.converged, "residual_seed": self.residual_seed,
-                "residual": self.residual, "color_residual_seed": self.color_residual_seed,
-                "color_residual": self.color_residual, "kept": self.kept, "rejected": self.rejected}
+        return {k: v for k, v in asdict(self).items() if k != "T"}
 
 
 class GaussianRefiner:
