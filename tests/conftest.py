@@ -139,6 +139,17 @@ class Health:
         return max(self.times) if self.times else float("inf")
 
 
+def assert_responsive(h: Health) -> None:
+    """The server kept answering /api/health while the test did something hostile. A blocked event loop
+    shows as seconds-long answers (a 25M-point inflate, a 3 MB body parsed on the loop: 1.5-6 s before the
+    fixes); typical answers take milliseconds. The bounds leave room for a loaded 2-core CI machine, where
+    single answers reached 0.55 s with nothing blocked (a fixed 0.5 s bound failed there)."""
+    import numpy as np
+
+    assert h.times, "no health answer came back"
+    assert float(np.median(h.times)) < 0.25 and h.worst < 2.0, (sorted(h.times)[-5:], len(h.times))
+
+
 def wait_done(base: str, job_id: str, timeout: float = 120) -> dict:
     """Poll ``GET /api/jobs/{id}`` until the job is final; returns it (fails the test on timeout)."""
     import httpx
