@@ -1,7 +1,8 @@
 # Two commands for a fresh machine (see README):
 #   make demo   set up .venv, start the debugger on http://127.0.0.1:8000 and register the built-in
 #               demo pair (two real ICL-NUIM scans shipped in the package) in it (Ctrl-C stops it)
-#   make test   set up .venv with the test tools and run the test suite
+#   make test   set up .venv with the test tools and run the test suite (the slow cases apart: make test-slow;
+#               make test-all runs both; .ci/run runs make test, then make test-slow)
 VENV ?= .venv
 export VENV
 
@@ -10,7 +11,7 @@ PORT ?= 8000
 RERUN_GRPC_PORT ?= 0
 RERUN_WEB_PORT ?= 0
 
-.PHONY: setup setup-dev demo demo-cli app test lint clean bench bench-app
+.PHONY: setup setup-dev demo demo-cli app test test-slow test-all lint clean bench bench-app
 
 setup:
 	@bash scripts/setup.sh
@@ -35,6 +36,12 @@ app: setup
 	$(VENV)/bin/gegs-app --host 127.0.0.1 --port $(PORT)
 
 test: setup-dev
+	$(VENV)/bin/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+test-slow: setup-dev
+	$(VENV)/bin/python -m pytest -q -m slow $(PYTEST_ARGS)
+
+test-all: setup-dev
 	$(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
 
 lint: setup-dev

@@ -1,166 +1,409 @@
-"""Calibrates the coarse stage's success gate (``RegistrationResult.success``) per matcher.
+"""Calibrates and checks the confidence behind ``RegistrationResult.success`` (issue #21).
 
-``success`` must say "this pose can be trusted": true for the pairs the coarse stage registers, false
-for pairs it gets wrong and for clouds that do not overlap at all. This script runs each matcher with
-the fine stage off on
+``confidence`` must be a probability that the coarse pose is correct (RRE < 15 deg and RTE < 30 cm;
+also reported at the paper's RMSE < 0.2 m), and ``success`` = confidence >= a threshold must hold at
+every overlap: a correct pose at 10-30% overlap is called registered, a wrong one or one of two clouds
+that do not overlap is not. Three steps, each resumable from its JSON:
 
-- positives: the 7-Scenes validation pairs (frames 400..495, overlap >= 10%, as in
-  ``learned_vs_fpfh.py``), synthetic seeds >= 9000 and the shared pairs of other scenes;
-- negatives (no overlap, so no pose is right): 7-Scenes frames of the whole sequence whose overlap is
-  below 1% (the same kitchen seen from elsewhere: the hardest case), 7-Scenes validation frames
-  against clouds of other scenes, and synthetic clouds of unrelated seeds;
+1. ``--collect SPLIT``: run each matcher (coarse stage only, ``matcher_fallback`` off, so a row says
+   what that matcher did) on the split's pairs and record the pose's :class:`Evidence` (what the
+   confidence reads, no ground truth) and, from the ground truth, whether the pose is correct.
+   - ``select`` (fits the model, chooses the thresholds): 7-Scenes frames 400-449 (all > 45% overlap),
+     pairs of one of them with a frame of 0-399 at 10-30% overlap, synthetic seeds 5000-5999 at 0.15 /
+     0.25 / 0.4 overlap; no-overlap pairs: 7-Scenes frames < 450 with < 1% overlap,
+     unrelated synthetic rooms (seeds 5100+ vs 5200+), 7-Scenes frames against synthetic rooms.
+   - ``report`` (nothing here chose anything): 7-Scenes frames 450-499 (and, at 10-30%, one of them with a
+     frame of 0-399), the unseen-scene pairs
+     (ICL-NUIM, Open3D fragments), synthetic seeds >= 9000 (and 9100-9102, rooms where a slide along
+     plain walls is ambiguous); no-overlap pairs: 7-Scenes frames >= 450 against far frames (< 1%
+     overlap), against the ICL-NUIM / Open3D clouds, unrelated synthetic rooms (9100+ vs 9200+).
+2. ``--fit ROWS.json --out FILE``: one logistic model per matcher on the select rows, the success
+   threshold (the lowest at which at most 1% of wrong poses and no no-overlap pair pass, pooled over
+   the matchers) and the fine stage's rule-out (the confidence 99% of correct poses reach), written
+   with their provenance (``gegs/weights/confidence.json`` is the shipped one).
+3. ``--report ROWS.json [--model FILE]``: per matcher and overlap bin (>= 30%, 10-30%, below 10%,
+   none): correct poses called registered, wrong poses called registered, no-overlap pairs called
+   registered, the expected calibration error (ECE, 10 bins) and a reliability table (predicted vs
+   observed); ``--png`` draws the reliability diagram.
 
-and records, per run, the statistics a gate can read without ground truth: inlier count, inlier
-ratio, the overlap score of the pose (``details.overlap_score``) and how many superpoint patches the
-inliers come from (``details.inlier_patches``). A run is "correct" when RRE < 15 deg and RTE < 30 cm.
-It prints, per matcher, the false-accept rate (runs the gate passes whose pose is wrong) and the
-recall (correct runs the gate passes) of the configured gate (``estimator.min_inliers``,
-``min_inlier_ratio``, ``min_inlier_patches``, ``min_overlap``) and of a grid of alternatives; the
-first grid row is the gate before this calibration (12 inliers, 5%, nothing else).
+    python benchmarks/success_gate.py                  # collect both splits, fit on select, report on report
+    python benchmarks/success_gate.py --quick          # a fifth of the pairs (a smoke run, not a result)
+    python benchmarks/success_gate.py --collect report --json out/gate_report.json
+    python benchmarks/success_gate.py --report out/gate_report.json --model my_confidence.json
 
-    python benchmarks/success_gate.py [--json out/success_gate.json] [--quick] [--from-json FILE]
+To recalibrate on your own data: collect rows on pairs with ground truth (the ``collect`` function
+takes any ``(group, Pair)`` iterable: a group starting with ``neg`` marks a pair without overlap), fit,
+and pass the file as ``estimator.confidence_model`` (``gegs register --config``).
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
+import subprocess
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from learned_vs_fpfh import shared_other_pairs, synthetic_pairs, validation_pairs  # noqa: E402
+from learned_vs_fpfh import rgbd_pairs, unseen_pairs  # noqa: E402
 
 from gegs import metrics  # noqa: E402
 from gegs.config import RegistrationConfig  # noqa: E402
 from gegs.data import shared_data_dir  # noqa: E402
+from gegs.geometry.neighbors import overlap_ratio  # noqa: E402
+from gegs.geometry.se3 import apply  # noqa: E402
 from gegs.pipeline import Pipeline  # noqa: E402
+from gegs.registration.confidence import ConfidenceModel, Evidence, fit_logistic  # noqa: E402
 from gegs.types import Pair  # noqa: E402
 
+BINS = (">=30%", "10-30%", "<10%", "none")
+SEVEN = ("7scenes_redkitchen", "seq_0_499")
 
-def negative_pairs(root: Path, n_same: int = 40, n_synth: int = 10):
-    """Pairs without any overlap: (group, Pair with T_gt None)."""
-    from gegs.data.pairs import load_pair
+
+# ------------------------------------------------------------------------------------------------ pairs
+def _synth(seed: int, overlap: float):
+    from gegs.data.synthetic import make_pair
+    from gegs.errors import ConfigError
+
+    try:
+        return make_pair(overlap=overlap, seed=seed)
+    except ConfigError:  # this seed's camera paths cannot reach the overlap: not a pair
+        return None
+
+
+def _no_overlap_7s(root: Path, n: int, pick, seed: int):
+    """7-Scenes frame pairs with < 1% overlap: the same kitchen seen from elsewhere (the hardest case)."""
     from gegs.data.rgbd import RGBDSequence, make_pair
-    from gegs.data.synthetic import make_pair as synth
 
-    seq = RGBDSequence.detect(root / "7scenes_redkitchen" / "seq_0_499")
+    seq = RGBDSequence.detect(root.joinpath(*SEVEN))
     frames = list(seq.frames)
-    rng = np.random.default_rng(0)
-    found, tries = 0, 0
-    while found < n_same and tries < 20 * n_same:
+    rng = np.random.default_rng(seed)
+    found = tries = 0
+    while found < n and tries < 30 * n:
         tries += 1
-        a, b = (int(x) for x in rng.choice(frames, 2, replace=False))
+        a, b = pick(rng, frames)
         p = make_pair(seq, a, b)
         if max(p.meta["overlap_src"], p.meta["overlap_tgt"]) < 0.01:
             found += 1
-            yield "neg 7S no-overlap", Pair(p.src, p.tgt, None, {}, f"7S {a}-{b} (no overlap)")
-    # not the nocolor_* (3DMatch) clouds: Predator's is 3DMatch's 7-scenes-redkitchen, the same kitchen,
-    # and GeoTransformer's demo pair may be too, so they can truly overlap a 7-Scenes frame
-    others = [load_pair(f) for f in sorted((root / "pairs").glob("*.npz"))
-              if not f.name.startswith(("7scenes", "nocolor"))]
-    val = [f for f in frames if f >= 400][::10]
-    for k, f in enumerate(val):
-        o = others[k % len(others)]
-        p = make_pair(seq, f, f + 5 if f + 5 in seq.frames else f - 5)
+            yield "neg 7S far frames", Pair(p.src, p.tgt, None, {}, f"7S {a}-{b} (no overlap)")
+
+
+def _low_overlap_7s(root: Path, firsts, seconds, group: str):
+    """Kitchen pairs at 10-30% overlap. Within 400-449 (and mostly within 450-499) the camera hardly
+    moves (every pair overlaps > 45%), so real low-overlap pairs take one frame from 0-399, the training
+    range: the network has seen that frame (among its own neighbours), never this pair."""
+    from gegs.data.rgbd import RGBDSequence, make_pair
+
+    seq = RGBDSequence.detect(root.joinpath(*SEVEN))
+    for a in firsts:
+        for b in seconds:
+            if a in seq.frames and b in seq.frames:
+                p = make_pair(seq, a, b)
+                if 0.1 <= min(p.meta["overlap_src"], p.meta["overlap_tgt"]) < 0.3:
+                    yield group, p
+
+
+PARTS = ("7s", "7s-low", "synth", "neg")
+
+
+def select_pairs(root: Path, quick: bool = False, parts=PARTS):
+    """The calibration split: fits the model and chooses the thresholds (``parts``: which of
+    :data:`PARTS` to make)."""
+    k = 5 if quick else 1
+    if "7s" in parts:  # every pair overlaps > 45% here
+        yield from list(rgbd_pairs(root.joinpath(*SEVEN), "7S", frames=list(range(400, 450)), stride=4))[::k]
+    if "7s-low" in parts:
+        yield from _low_overlap_7s(root, range(160, 400, 40 if quick else 20), range(400, 450, 5),
+                                   "7S low (0-399 x 400-449)")
+    if "synth" in parts:
+        for s in range(5000, 5000 + (4 if quick else 20)):
+            for ov in (0.15, 0.25, 0.4):
+                p = _synth(s, ov)
+                if p is not None:
+                    yield "synth", p
+    if "neg" not in parts:
+        return
+    yield from _no_overlap_7s(root, 6 if quick else 30, lambda rng, fr: (int(x) for x in rng.choice(
+        [f for f in fr if f < 450], 2, replace=False)), seed=1)
+    for j in range(2 if quick else 10):
+        a, b = _synth(5100 + j, 0.4), _synth(5200 + j, 0.4)
+        if a is not None and b is not None:
+            yield "neg synth rooms", Pair(a.src, b.tgt, None, {}, f"synth {5100 + j} vs {5200 + j}")
+    from gegs.data.rgbd import RGBDSequence, make_pair
+    seq = RGBDSequence.detect(root.joinpath(*SEVEN))
+    for j, f in enumerate(range(400, 450, 25 if quick else 5)):
+        s = _synth(5300 + j, 0.4)
+        if s is not None:
+            p = make_pair(seq, f, f + 3)
+            yield "neg 7S vs synth", Pair(p.src, s.tgt, None, {}, f"7S {f} vs synth {5300 + j}")
+
+
+def report_pairs(root: Path, quick: bool = False, parts=PARTS):
+    """The report split: nothing here chose a model, a threshold or a design."""
+    from gegs.data.pairs import load_pair
+    from gegs.data.rgbd import RGBDSequence, make_pair
+
+    k = 5 if quick else 1
+    if "7s" in parts:  # every pair overlaps > 30% here (at this stride)
+        yield from list(rgbd_pairs(root.joinpath(*SEVEN), "7S", frames=list(range(450, 500)), stride=4))[::k]
+        yield from list(unseen_pairs(root, max_icl=40))[::k]
+    if "7s-low" in parts:
+        yield from _low_overlap_7s(root, range(0, 400, 40 if quick else 20), range(455, 500, 10),
+                                   "7S low (0-399 x 450-499)")
+    if "synth" in parts:
+        for s in range(9000, 9000 + (4 if quick else 20)):
+            for ov in (0.15, 0.4):
+                p = _synth(s, ov)
+                if p is not None:
+                    yield "synth", p
+        for s in (9100, 9101, 9102):
+            p = _synth(s, 0.4)
+            if p is not None:
+                yield "synth ambiguous", p
+    if "neg" not in parts:
+        return
+    yield from _no_overlap_7s(root, 6 if quick else 30, lambda rng, fr: (
+        int(rng.choice([f for f in fr if f >= 450])), int(rng.choice(fr))), seed=2)
+    seq = RGBDSequence.detect(root.joinpath(*SEVEN))
+    others = [load_pair(f) for f in sorted((root / "pairs").glob("*.npz")) if f.name.startswith(("icl_", "open3d_"))]
+    for j, f in enumerate(range(450, 495, 25 if quick else 5)):
+        o = others[j % len(others)]
+        p = make_pair(seq, f, f + 3)
         yield "neg cross-scene", Pair(p.src, o.tgt, None, {}, f"7S {f} vs {o.name}")
         yield "neg cross-scene", Pair(o.src, p.tgt, None, {}, f"{o.name} vs 7S {f}")
-    for k in range(n_synth):
-        a, b = synth(overlap=0.4, seed=9100 + k), synth(overlap=0.4, seed=9200 + k)
-        yield "neg synth", Pair(a.src, b.tgt, None, {}, f"synth {9100 + k} vs {9200 + k}")
+    for j in range(2 if quick else 10):
+        a, b = _synth(9100 + j, 0.4), _synth(9200 + j, 0.4)
+        if a is not None and b is not None:
+            yield "neg synth rooms", Pair(a.src, b.tgt, None, {}, f"synth {9100 + j} vs {9200 + j}")
 
 
-def run_rows(matchers, sources) -> list[dict]:
+# ---------------------------------------------------------------------------------------------- collect
+def overlap_of(pair: Pair) -> float | None:
+    m = pair.meta or {}
+    if "overlap_src" in m:
+        return float(min(m["overlap_src"], m["overlap_tgt"]))
+    if pair.T_gt is None:
+        return None
+    return float(min(overlap_ratio(pair.src.xyz, pair.tgt.xyz, pair.T_gt)))
+
+
+def bin_of(o: float | None) -> str:
+    return "none" if o is None else ">=30%" if o >= 0.3 else "10-30%" if o >= 0.1 else "<10%"
+
+
+def pose_rmse(T: np.ndarray, T_gt: np.ndarray, xyz: np.ndarray) -> float:
+    """RMS distance between the source points moved by the estimate and by the truth (m)."""
+    x = xyz[:: max(1, len(xyz) // 5000)]
+    return float(np.sqrt(np.mean(np.sum((apply(T, x) - apply(T_gt, x)) ** 2, axis=1))))
+
+
+def pipelines(matchers: list[str]) -> dict[str, Pipeline]:
     pipes = {}
     for m in matchers:
         cfg = RegistrationConfig()
-        cfg.matcher = m
-        cfg.fine.enabled = False
+        cfg.matcher, cfg.fine.enabled, cfg.matcher_fallback = m, False, False
+        cfg.estimator.gate = "thresholds"  # the evidence is recorded either way; no model is needed to collect
         pipes[m] = Pipeline(cfg)
-    rows, t0 = [], time.perf_counter()
+    return pipes
+
+
+def collect(matchers: list[str], sources, path: Path, split: str) -> list[dict]:
+    """Rows (one per pair and matcher), saved to ``path`` as they come; pairs already there are skipped."""
+    rows = json.loads(path.read_text())["rows"] if path.is_file() else []
+    done = {(r["pair"], r["matcher"]) for r in rows}
+    pipes = pipelines(matchers)
+    t0 = time.perf_counter()
     for k, (group, pair) in enumerate(sources):
+        o = None
         for m, pipe in pipes.items():
+            if (pair.name, m) in done:
+                continue
+            o = overlap_of(pair) if o is None and pair.T_gt is not None else o
             res = pipe.run(pair)
-            d = res.details
-            ok = bool(pair.T_gt is not None and metrics.rre(res.transform, pair.T_gt) < 15
-                      and metrics.rte(res.transform, pair.T_gt) < 0.3)
-            rows.append({"group": group, "pair": pair.name, "matcher": m, "correct": ok,
-                         "negative": group.startswith("neg"), "n_inliers": res.n_inliers,
-                         "inlier_ratio": res.inlier_ratio, "overlap": d.get("overlap_score") or 0.0,
-                         "patches": d.get("inlier_patches", 0), "n_matches": d.get("n_point_matches", 0),
-                         "n_superpoints": min(d.get("n_superpoints", [0, 0])),
-                         "gate_passed": bool(res.success)})
-        if k % 20 == 0:
-            print(f"{k + 1} pairs, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+            row = {"split": split, "group": group, "pair": pair.name, "matcher": m, "overlap": o,
+                   "bin": "none" if group.startswith("neg") else bin_of(o), "evidence": res.details["evidence"],
+                   "seconds": res.timings.get("total", 0.0)}
+            if pair.T_gt is not None:
+                rre, rte = metrics.rre(res.transform, pair.T_gt), metrics.rte(res.transform, pair.T_gt)
+                row.update(rre=rre, rte=rte, rmse=pose_rmse(res.transform, pair.T_gt, pair.src.xyz),
+                           correct=bool(rre < 15 and rte < 0.3))
+                row["correct_rmse"] = bool(row["rmse"] < 0.2)
+            else:
+                row.update(correct=False, correct_rmse=False)
+            rows.append(row)
+        if k % 10 == 0:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"rows": rows}))
+            print(f"{split}: {k + 1} pairs, {len(rows)} rows, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    path.write_text(json.dumps({"rows": rows}))
     return rows
 
 
-def rates(rows: list[dict], passed: np.ndarray) -> dict:
-    correct = np.array([r["correct"] for r in rows])
-    neg = np.array([r["negative"] for r in rows])
-    wrong = ~correct
-    return {"recall": float(passed[correct].mean()) if correct.any() else float("nan"),
-            "false_accept": float(passed[wrong].mean()) if wrong.any() else float("nan"),
-            "false_accept_negatives": float(passed[neg].mean()) if neg.any() else float("nan"),
-            "n_correct": int(correct.sum()), "n_wrong": int(wrong.sum()), "n_negative": int(neg.sum())}
+# -------------------------------------------------------------------------------------------------- fit
+def evidence(row: dict) -> Evidence:
+    return Evidence(**row["evidence"])
 
 
-def gate(rows, min_inliers, min_ratio, min_patches, min_overlap) -> np.ndarray:
-    return np.array([r["n_inliers"] >= min_inliers and r["inlier_ratio"] >= min_ratio and r["patches"] >= min_patches
-                     and r["overlap"] >= min_overlap for r in rows])
-
-
-def report(rows: list[dict]) -> None:
+def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
+    names = list(evidence(rows[0]).features())
+    models = {}
     for m in dict.fromkeys(r["matcher"] for r in rows):
         rs = [r for r in rows if r["matcher"] == m]
-        cur = rates(rs, np.array([r["gate_passed"] for r in rs]))
-        print(f"\n## {m}: configured gate: recall {cur['recall']:.1%} of {cur['n_correct']} correct, "
-              f"false accepts {cur['false_accept']:.1%} of {cur['n_wrong']} wrong "
-              f"({cur['false_accept_negatives']:.1%} of {cur['n_negative']} no-overlap pairs)")
-        for key in ("n_inliers", "inlier_ratio", "patches", "overlap"):
-            for label, sel in (("correct", lambda r: r["correct"]), ("wrong, overlapping",
-                               lambda r: not r["correct"] and not r["negative"]), ("no overlap", lambda r: r["negative"])):
-                v = np.array([r[key] for r in rs if sel(r)], dtype=float)
-                if len(v):
-                    q = np.percentile(v, [0, 5, 50, 95, 100])
-                    print(f"  {key:13s} {label:19s} n={len(v):3d}  min {q[0]:.3g}  p5 {q[1]:.3g}  "
-                          f"median {q[2]:.3g}  p95 {q[3]:.3g}  max {q[4]:.3g}")
-        print("  | min_inliers | min_ratio | min_patches | min_overlap | recall | false accepts | no-overlap accepts |")
-        print("  |---|---|---|---|---|---|---|")
-        grid = [(12, 0.05, 0, 0.0)]  # the gate before this calibration
-        grid += list(itertools.product((12,), (0.05,), (0, 20, 24, 28, 30), (0.0, 0.25, 0.3)))[1:]
-        for mi, mr, mp, mo in grid:
-            r = rates(rs, gate(rs, mi, mr, mp, mo))
-            print(f"  | {mi} | {mr:.2f} | {mp} | {mo:.2f} | {r['recall']:.1%} | {r['false_accept']:.1%} | "
-                  f"{r['false_accept_negatives']:.1%} |")
+        X = np.array([[evidence(r).features()[f] for f in names] for r in rs])
+        y = np.array([r["correct"] for r in rs], dtype=float)
+        models[m] = fit_logistic(X, y, names, l2=l2).__dict__
+    model = ConfidenceModel({"models": models, "default": "fpfh" if "fpfh" in models else next(iter(models)),
+                             "threshold": 0.5, "rule_out": 0.1})
+    p = predict(model, rows)
+    correct = np.array([r["correct"] for r in rows])
+    neg = np.array([r["bin"] == "none" for r in rows])
+    wrong = ~correct
+    grid = np.round(np.arange(0.05, 1.0, 0.01), 2)
+    ok = [t for t in grid if (p[wrong] >= t).mean() <= 0.01 and not (p[neg] >= t).any()]
+    model.threshold = float(ok[0]) if ok else 0.99
+    model.rule_out = float(np.clip(np.percentile(p[correct], 1) if correct.any() else 0.1, 0.01, model.threshold))
+    model.rule_out = float(np.floor(model.rule_out * 100) / 100)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        commit = ""
+    model.provenance = {
+        "fitted": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "by": "benchmarks/success_gate.py --fit",
+        "rows": source, "commit": commit, "l2": l2, "criterion": "correct = RRE < 15 deg and RTE < 30 cm",
+        "threshold_rule": "lowest threshold at which <= 1% of wrong poses and no no-overlap pair pass (pooled)",
+        "rule_out_rule": "the 1st percentile of correct poses' confidence (the fine stage runs from there)",
+        "counts": {m: {"rows": sum(r["matcher"] == m for r in rows), "correct": sum(r["matcher"] == m and r["correct"]
+                                                                                    for r in rows),
+                       "no_overlap": sum(r["matcher"] == m and r["bin"] == "none" for r in rows)}
+                   for m in models},
+        "groups": sorted({r["group"] for r in rows}),
+    }
+    return model
+
+
+def predict(model: ConfidenceModel, rows: list[dict]) -> np.ndarray:
+    return np.array([model(evidence(r), r["matcher"])[0] for r in rows])
+
+
+# ----------------------------------------------------------------------------------------------- report
+def ece(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
+    """Expected calibration error: the count-weighted |mean predicted - observed| over equal-width bins."""
+    if len(p) == 0:
+        return float("nan")
+    k = np.minimum((p * bins).astype(int), bins - 1)
+    return float(sum(abs(p[k == b].mean() - y[k == b].mean()) * (k == b).sum() for b in range(bins) if (k == b).any())
+                 / len(p))
+
+
+def _rate(mask: np.ndarray, passed: np.ndarray) -> str:
+    return f"{passed[mask].mean():.1%} ({int(passed[mask].sum())}/{int(mask.sum())})" if mask.any() else "-"
+
+
+def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
+    out = [f"threshold {model.threshold:.2f} (success = confidence >= it), fine stage from {model.rule_out:.2f}"]
+    p_all = predict(model, rows)
+    for m in dict.fromkeys(r["matcher"] for r in rows):
+        sel = np.array([r["matcher"] == m for r in rows])
+        rs = [r for r in rows if r["matcher"] == m]
+        p = p_all[sel]
+        y = np.array([r["correct"] for r in rs])
+        y2 = np.array([r["correct_rmse"] for r in rs])
+        b = np.array([r["bin"] for r in rs])
+        passed = p >= model.threshold
+        out += [f"\n## {m} ({len(rs)} runs; correct = RRE < 15 deg and RTE < 30 cm)",
+                "| bin | runs | correct | correct called registered | wrong called registered | "
+                "no-overlap called registered | ECE | ECE (RMSE < 0.2 m) |", "|---|---|---|---|---|---|---|---|"]
+        for name in BINS + ("all",):
+            k = np.ones(len(rs), bool) if name == "all" else b == name
+            if not k.any():
+                continue
+            neg = k & (b == "none")
+            out.append(f"| {name} | {int(k.sum())} | {int(y[k].sum())} | {_rate(k & y, passed)} | "
+                       f"{_rate(k & ~y & (b != 'none'), passed)} | {_rate(neg, passed)} | {ece(p[k], y[k]):.3f} | "
+                       f"{ece(p[k], y2[k]):.3f} |")
+        out += ["", "reliability (all bins): | predicted | runs | observed correct |", "|---|---|---|"]
+        edges = np.linspace(0, 1, 11)
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            k = (p >= lo) & ((p < hi) if hi < 1 else (p <= hi))
+            if k.any():
+                out.append(f"| {lo:.1f}-{hi:.1f} (mean {p[k].mean():.2f}) | {int(k.sum())} | {y[k].mean():.2f} |")
+    if png:
+        _plot(rows, p_all, png)
+        out.append(f"\nreliability diagram: {png}")
+    return "\n".join(out)
+
+
+def _plot(rows, p_all, png: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot([0, 1], [0, 1], "k:", lw=1)
+    for m in dict.fromkeys(r["matcher"] for r in rows):
+        sel = np.array([r["matcher"] == m for r in rows])
+        p, y = p_all[sel], np.array([r["correct"] for r in rows if r["matcher"] == m])
+        k = np.minimum((p * 10).astype(int), 9)
+        xs = [p[k == b].mean() for b in range(10) if (k == b).any()]
+        ys = [y[k == b].mean() for b in range(10) if (k == b).any()]
+        ax.plot(xs, ys, "o-", label=m)
+    ax.set(xlabel="predicted confidence", ylabel="observed fraction correct", title="reliability (report split)")
+    ax.legend()
+    Path(png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100, bbox_inches="tight")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--json", default="out/success_gate.json")
-    ap.add_argument("--from-json", default="", help="report on rows saved by an earlier run")
-    ap.add_argument("--quick", action="store_true", help="every 4th validation pair, fewer negatives")
+    ap.add_argument("--collect", choices=("select", "report"))
+    ap.add_argument("--json", default="", help="rows file (default out/gate_SPLIT.json)")
+    ap.add_argument("--fit", default="", help="fit on these rows")
+    ap.add_argument("--out", default="", help="--fit: write the model here (default: print only)")
+    ap.add_argument("--report", default="", help="report on these rows")
+    ap.add_argument("--model", default="", help="the calibration to report (default the shipped one)")
+    ap.add_argument("--png", default="", help="--report: also draw the reliability diagram here")
+    ap.add_argument("--quick", action="store_true", help="a fifth of the pairs (a smoke run, not a result)")
     ap.add_argument("--matchers", default="fpfh,learned")
+    ap.add_argument("--parts", default=",".join(PARTS), help=f"--collect: which pairs ({', '.join(PARTS)})")
     args = ap.parse_args()
-    if args.from_json:
-        report(json.loads(Path(args.from_json).read_text())["rows"])
+    matchers = args.matchers.split(",")
+    if args.fit:
+        model = fit(json.loads(Path(args.fit).read_text())["rows"], args.fit)
+        text = json.dumps(model.to_json(), indent=1)
+        if args.out:
+            Path(args.out).write_text(text + "\n")
+            print(f"wrote {args.out}: threshold {model.threshold:.2f}, rule-out {model.rule_out:.2f}")
+        else:
+            print(text)
+        return 0
+    if args.report:
+        model = ConfidenceModel.load(args.model or None)
+        print(report(json.loads(Path(args.report).read_text())["rows"], model, args.png))
         return 0
     root = shared_data_dir()
     if root is None:
         print("the shared data folder was not found (GEGS_SHARED_DATA)", file=sys.stderr)
         return 2
-    val = list(validation_pairs(root))
-    sources = (val[::4] if args.quick else val) + list(synthetic_pairs(3 if args.quick else 10))
-    sources += list(shared_other_pairs(root))
-    sources += list(negative_pairs(root, n_same=10 if args.quick else 40, n_synth=3 if args.quick else 10))
-    rows = run_rows(args.matchers.split(","), sources)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"rows": rows}, indent=1))
-    report(rows)
+    splits = [args.collect] if args.collect else ["select", "report"]
+    files = {}
+    for split in splits:
+        files[split] = Path(args.json or f"out/gate_{split}{'_quick' if args.quick else ''}.json")
+        parts = tuple(args.parts.split(","))
+        src = (select_pairs if split == "select" else report_pairs)(root, args.quick, parts)
+        collect(matchers, src, files[split], split)
+    if args.collect:
+        return 0
+    model_path = Path(args.out or f"out/confidence{'_quick' if args.quick else ''}.json")
+    model = fit(json.loads(files["select"].read_text())["rows"], str(files["select"]))
+    model_path.write_text(json.dumps(model.to_json(), indent=1) + "\n")
+    print(f"fitted on the select split -> {model_path}")
+    print(report(json.loads(files["report"].read_text())["rows"], model, args.png))
     return 0
 
 

@@ -224,8 +224,8 @@ def register(source: Any, target: Any, *, config: RegistrationConfig | dict | No
             ``config.preprocess.voxel`` (0.05 m with the default config).
 
     Returns:
-        :class:`RegistrationResult`: ``transform`` (also ``transformation``), ``success``, ``reason``,
-        ``fitness``, ``inlier_rmse``, ``timings``, ... (``metrics`` stays empty: no ground truth here;
+        :class:`RegistrationResult`: ``transform`` (also ``transformation``), ``success``, ``confidence``
+        (calibrated P(pose correct)), ``outcome``, ``reason``, ``fitness``, ``inlier_rmse``, ``timings``, ... (``metrics`` stays empty: no ground truth here;
         :func:`register_pair` takes a pair that has one).
 
     Raises:

@@ -5,6 +5,7 @@
   edge-length 0.9 and distance checkers, 100k iterations at confidence 0.999.
 - :func:`colored_icp`: multi-scale colored ICP, the "Colored point cloud registration" tutorial:
   radii 4/2/1 cm with 50/30/14 iterations.
+- :func:`generalized_icp`: GICP at the same scales, small_gicp when installed (``gegs[bench]``), else Open3D.
 
 They are baselines only: GeGS's own stages never call them (the fine stage must beat colored ICP
 with its own code). They are here so that a benchmark runs both on the same pairs in one run.
@@ -110,23 +111,38 @@ def _mutual_feature_matches(sx: np.ndarray, tx: np.ndarray, sf: np.ndarray, tf: 
 
 
 def generalized_icp(src: PointCloud, tgt: PointCloud, init: np.ndarray, voxels: tuple[float, ...] = (0.04, 0.02, 0.01),
-                    iterations: tuple[int, ...] = (50, 30, 14)) -> BaselineResult:
-    """GICP (Segal et al. 2009) from ``init``, coarse to fine, correspondences within 2 voxels. small_gicp
-    when it is installed (``pip install small_gicp``; not in this machine's package index), else Open3D's
-    ``registration_generalized_icp``; ``method`` says which ran."""
+                    iterations: tuple[int, ...] = (50, 30, 14), backend: str = "auto") -> BaselineResult:
+    """GICP (Segal et al. 2009) from ``init``, coarse to fine, correspondences within 2 voxels.
+
+    ``backend`` 'auto': small_gicp (Koide 2024; ``pip install 'gegs[bench]'``) when it imports, else Open3D's
+    ``registration_generalized_icp``; 'small_gicp' / 'open3d' force one. ``method`` says which ran. small_gicp
+    does its own voxel downsampling, covariances (10 neighbours, its default) and KD-tree per level, on
+    every core (as Open3D's ICP does)."""
+    if backend not in ("auto", "small_gicp", "open3d"):
+        raise ValueError(f"backend must be auto, small_gicp or open3d, got {backend!r}")
+    small_gicp = None
+    if backend != "open3d":
+        try:
+            import small_gicp
+        except ImportError:
+            if backend == "small_gicp":
+                raise
     with _Stopwatch() as clock:
         T = np.asarray(init, dtype=np.float64).copy()
-        try:
-            import small_gicp  # noqa: F401
-        except ImportError:
-            small_gicp = None
-        if small_gicp is not None:  # pragma: no cover - not installable here
+        if small_gicp is not None:
+            import os
+
+            threads = max(1, os.cpu_count() or 1)
+            s64, t64 = src.xyz.astype(np.float64), tgt.xyz.astype(np.float64)
+            r = sd = None
             for v, it in zip(voxels, iterations):
-                r = small_gicp.align(tgt.xyz.astype(np.float64), src.xyz.astype(np.float64), T,
-                                     registration_type="GICP", downsampling_resolution=v,
-                                     max_correspondence_distance=2 * v, max_iterations=it)
-                T = np.asarray(r.T_target_source)
-            return BaselineResult(T, clock.seconds, float("nan"), float("nan"), "small_gicp")
+                td, tree = small_gicp.preprocess_points(t64, downsampling_resolution=v, num_threads=threads)
+                sd, _ = small_gicp.preprocess_points(s64, downsampling_resolution=v, num_threads=threads)
+                r = small_gicp.align(td, sd, tree, T, registration_type="GICP", max_correspondence_distance=2 * v,
+                                     num_threads=threads, max_iterations=it)
+                T = np.asarray(r.T_target_source, dtype=np.float64).copy()
+            fitness = float(r.num_inliers) / max(1, sd.size())  # the finest level's, as Open3D's
+            return BaselineResult(T, clock.seconds, fitness, float("nan"), "small_gicp")
         import open3d as o3d
 
         reg = o3d.pipelines.registration

@@ -174,7 +174,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     if not batch:
         pair = load_inputs(args.inputs, args.gt)
         res = _register_one(pipe, pair, init, args.rrd, args.json)
-        return 0 if res.success else 3
+        return exit_code(res)
     from gegs.data.pairs import load_pair
 
     worst = 0
@@ -183,8 +183,13 @@ def cmd_register(args: argparse.Namespace) -> int:
         print(f"== {pair.name or Path(path).stem}")
         out = Path(args.json_dir) / f"{Path(path).stem}.json" if args.json_dir else None
         res = _register_one(pipe, pair, None, None, out)
-        worst = max(worst, 0 if res.success else 3)
+        worst = max(worst, exit_code(res))
     return worst
+
+
+def exit_code(res) -> int:
+    """0 registered, 4 uncertain (refined, not trusted), 3 not registered."""
+    return 0 if res.success else 4 if res.outcome == "uncertain" else 3
 
 
 def _register_one(pipe, pair, init, rrd: str | None, json_path) -> object:
@@ -208,8 +213,9 @@ def _register_one(pipe, pair, init, rrd: str | None, json_path) -> object:
     out = res.to_json()
     out["pair"] = pair.name
     print(_fmt_T(res.transform))
-    status = "success" if res.success else "FAILED"
-    print(f"gegs: {status}: {res.reason} ({res.timings.get('total', 0):.2f} s)", file=sys.stderr)
+    conf = "" if res.confidence is None else f" (confidence {res.confidence:.2f})"
+    print(f"gegs: {res.outcome or ('registered' if res.success else 'not registered')}{conf}: {res.reason} "
+          f"({res.timings.get('total', 0):.2f} s)", file=sys.stderr)
     if res.metrics:
         m = res.metrics
         rmse = "n/a" if m.get("rmse_m") is None else f"{m['rmse_m']:.4f} m"

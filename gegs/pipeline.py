@@ -85,6 +85,12 @@ class RegistrationResult:
     fitness: float = 0.0
     inlier_rmse: float = 0.0
     max_correspondence_distance: float = 0.0
+    # P(the pose is correct: RRE < 15 deg, RTE < 30 cm), calibrated (gegs.registration.confidence); None
+    # when no coarse stage ran (a start pose was given) or under estimator.gate = 'thresholds'
+    confidence: float | None = None
+    # 'registered' (success) / 'uncertain' (not trusted, refined anyway: the confidence did not rule it
+    # out) / 'not registered'; the one rule is gegs.registration.gate.Verdict.outcome
+    outcome: str = ""
 
     @property
     def transformation(self) -> np.ndarray:
@@ -123,6 +129,9 @@ def check_config(config: RegistrationConfig) -> RegistrationConfig:
     check_device(cfg.device)
     if cfg.matcher == "learned" and cfg.model.weights and not Path(cfg.model.weights).is_file():
         raise ConfigError(f"config model.weights: {cfg.model.weights!r}: no such checkpoint file")
+    e = cfg.estimator
+    if e.gate == "confidence" and e.confidence_model and not Path(e.confidence_model).is_file():
+        raise ConfigError(f"config estimator.confidence_model: {e.confidence_model!r}: no such calibration file")
     return cfg
 
 
@@ -171,7 +180,7 @@ class Pipeline:
         self.matcher = make_matcher(cfg)                                            # 2. (weights load here)
         self.fallback = FPFHMatcher(cfg.fpfh) if cfg.matcher == "learned" and cfg.matcher_fallback else None
         self.estimator = Estimator(cfg.estimator, cfg.coarse)                       # 3. LGR | RANSAC
-        self.gate = SuccessGate(cfg.estimator)
+        self.gate = SuccessGate(cfg.estimator, cfg.preprocess.voxel)
         self.gaussian = (GaussianRefiner(cfg.gaussian_registration, cfg.superpoints.voxel, cfg.preprocess.voxel)
                          if cfg.gaussian_registration.enabled else None)            # 4. eq. 6-9
         self.fine = None
@@ -224,7 +233,7 @@ class Pipeline:
             coarse = self._coarse(pair, src, tgt, run)                      # 2-3. matching, hypothesis, gate
             coarse = self._gaussian_registration(coarse, run)               # 4. eq. 6-9
         result = self._result(coarse, run)
-        if self.fine is not None and coarse.verdict.ok:                     # 5. fine (eq. 10-17), then polish
+        if self.fine is not None and coarse.verdict.run_fine:               # 5. fine (eq. 10-17), then polish
             self._fine(pair, result, coarse, run)
         run.timings["total"] = time.perf_counter() - run.t_start
         self._startup_timing(run.timings)
@@ -256,28 +265,30 @@ class Pipeline:
         training-free matcher tries (``matcher_fallback``) and is kept if it passes."""
         e = self.config.estimator
         verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
-        m, est, verdict = self._match(self.matcher, src, tgt, verify, run)
         used = self.config.matcher
+        m, est, verdict = self._match(self.matcher, used, src, tgt, verify, run)
         if not verdict.ok and self.fallback is not None:
             run.check()
-            m2, est2, v2 = self._match(self.fallback, src, tgt, verify, run)
+            m2, est2, v2 = self._match(self.fallback, "fpfh", src, tgt, verify, run)
             if v2.ok:
                 m, est, used = m2, est2, "fpfh"
-                verdict = Verdict(True, f"{v2.reason} (training-free matcher; the learned one: {verdict.reason})",
-                                  v2.patches)
+                verdict = dataclasses.replace(
+                    v2, reason=f"{v2.reason} (training-free matcher; the learned one: {verdict.reason})")
         self._emit_matches(run.emit, run.id, pair, src, tgt, m)
         run.emit(CoarsePose(run_id=run.id, T=est.T, method=est.method, n_inliers=est.n_inliers,
                             inlier_ratio=est.inlier_ratio))
         run.check()
         return Coarse(src, tgt, m, est, verdict, used, est.T)
 
-    def _match(self, matcher, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run):
-        """One matcher's correspondences, the estimator's pose on them and the gate's verdict."""
+    def _match(self, matcher, name: str, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run):
+        """One matcher's correspondences, the estimator's pose on them and the gate's verdict (``name``:
+        the matcher's, for its calibration)."""
         m = matcher(src, tgt)
         run.lap("matching")
         est = self.estimator(m, verify)
+        verdict = self.gate(est, m, src, tgt, name)  # a KD-tree query: counted with the estimator
         run.lap("estimator")
-        return m, est, self.gate(est, m.group)
+        return m, est, verdict
 
     def _gaussian_registration(self, c: Coarse, run: _Run) -> Coarse:
         if self.gaussian is None or c.estimate.n_inliers < 3:
@@ -290,16 +301,20 @@ class Pipeline:
 
     def _result(self, c: Coarse, run: _Run) -> RegistrationResult:
         if c.estimate is None:  # the start pose was given
-            return RegistrationResult(c.T, c.T, True, c.verdict.reason, 0, 0.0, "init", run.timings)
+            return RegistrationResult(c.T, c.T, True, c.verdict.reason, 0, 0.0, "init", run.timings,
+                                      outcome=c.verdict.outcome)
         est, m = c.estimate, c.matches
         details: dict[str, Any] = {"matcher": c.matcher, "n_superpoints": [len(c.src.superpoints), len(c.tgt.superpoints)],
                                    "n_superpoint_matches": len(m.sp_src), "n_point_matches": len(m),
                                    "n_hypotheses": est.n_hypotheses, "overlap_score": est.overlap,
                                    "inlier_patches": c.verdict.patches}
+        if c.verdict.evidence is not None:
+            details["evidence"] = c.verdict.evidence.to_json()
         if c.gaussian is not None:
             details["gaussian_registration"] = c.gaussian.details()
         return RegistrationResult(c.T, c.T, c.verdict.ok, c.verdict.reason, est.n_inliers, est.inlier_ratio,
-                                  est.method, run.timings, [], {}, details)
+                                  est.method, run.timings, [], {}, details, confidence=c.verdict.confidence,
+                                  outcome=c.verdict.outcome)
 
     def _startup_timing(self, timings: dict[str, float]) -> None:
         """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
@@ -353,7 +368,28 @@ class Pipeline:
         if po is not None:
             result.transform = po.T
             result.details["fine"]["polish"] = {k: v for k, v in asdict(po).items() if k not in ("T", "T_candidate")}
+        self._keep_the_matches(result, c)
         run.timings["fine"] = time.perf_counter() - t0
+
+    def _keep_the_matches(self, result: RegistrationResult, c: Coarse) -> None:
+        """The fine stage refines; it may not leave the pose the matches support. Where the refined pose
+        moves the coarse inliers (RMS) farther than the estimator's inlier distance, it has slid off (at
+        low overlap a wall or a counter lets the geometric loss slide: measured, 7-Scenes 300 -> 400 at
+        29% overlap, a 5 cm coarse pose slid to 49 cm with a lower fine-stage loss), and the coarse
+        pose is kept. A start pose given by hand has no matches: nothing to check."""
+        est = c.estimate
+        if est is None or not np.any(est.inliers):
+            return
+        P = np.asarray(c.matches.src_xyz, dtype=np.float64)[np.asarray(est.inliers, bool)]
+        d = apply(np.asarray(result.transform), P) - apply(np.asarray(result.coarse_transform), P)
+        moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+        tau = self.config.estimator.inlier_threshold
+        fine = result.details.setdefault("fine", {})
+        fine["inliers_moved_m"] = moved
+        if moved > tau:
+            result.transform = np.asarray(result.coarse_transform, dtype=np.float64).copy()
+            fine["kept_coarse"] = (f"the refined pose moved the {len(P)} coarse inliers {100 * moved:.0f} cm (RMS), "
+                                   f"more than the inlier distance ({100 * tau:.0f} cm): the coarse pose kept")
 
     def _evaluate(self, result: RegistrationResult, pair: Pair, distance: float | None, points) -> None:
         """Open3D's ``fitness`` / ``inlier_rmse`` of the final pose (no ground truth needed)."""

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up a virtual environment for GeGS in .venv (idempotent).
 #
-#   bash scripts/setup.sh          # runtime
+#   bash scripts/setup.sh          # runtime + the bench's anchors (gegs[bench]: small_gicp, KISS-Matcher)
 #   bash scripts/setup.sh --dev    # + test tools (pytest, httpx, playwright, ruff)
 #
 # TORCH_SPEC picks the torch build (default torch==2.13.0: on this project's machines a CPU wheel on
@@ -48,7 +48,7 @@ PIP=("$VENV/bin/python" -m pip -q --disable-pip-version-check)
 if [ "$DEV" = 1 ]; then
   "${PIP[@]}" install -e ".[dev]"
 else
-  "${PIP[@]}" install -e .
+  "${PIP[@]}" install -e ".[bench]"  # `make bench` runs ransac_gicp on small_gicp and the kiss_* baselines
 fi
 # Compile the Numba kernels into their on-disk cache now (minutes on a fresh clone), not in the first job.
 echo "setup: compiling the renderer's kernels (once)"

@@ -3,7 +3,7 @@
 "use strict";
 
 const $ = (sel) => document.querySelector(sel);
-const state = { job: null, source: null, losses: [], selectedIter: null, viewer: null, jobsTimer: null, pairs: {} };
+const state = { job: null, source: null, losses: [], selectedIter: null, viewer: null, jobsTimer: null, pairs: {}, attention: { n: 0, kinds: {} } };
 const pairName = (id) => (state.pairs[id] && state.pairs[id].name) || id;
 
 async function api(path, opts = {}) {
@@ -98,18 +98,40 @@ $("#upload").addEventListener("submit", async (ev) => {
 });
 
 // -- jobs -------------------------------------------------------------------------------------------
+// what a run was, in a few words: matcher, estimator (or a manual start), fine stage off
+function runKind(j) {
+  const c = j.config || {};
+  const parts = j.init ? ["manual start"] : [c.matcher === "fpfh" ? "training-free" : "learned", c.coarse || "lgr"];
+  if (c.fine && c.fine.enabled === false) parts.push("no fine");
+  return parts.join(" · ");
+}
+
+// the jobs grouped by pair (a pair's runs together: other matcher, estimator, config, a manual start)
 async function loadJobs() {
   let jobs;
   try { jobs = await api("/api/jobs"); } catch (_) { return; }
-  const ul = $("#jobs");
-  ul.replaceChildren(...jobs.slice(0, 50).map((j) => el("li", {
-    "data-job": j.id, class: state.job === j.id ? "selected" : "", onclick: () => openJob(j.id, true),
-    title: outcomeOf(j).reason || "" },
-  el("span", { class: `status ${outcomeClass(j)}`, title: outcomeOf(j).reason }, outcomeOf(j).label),
-  el("span", { class: "pair", title: j.pair_id }, pairName(j.pair_id)),
-  el("code", {}, j.id))));
+  state.jobs = jobs;
+  const groups = new Map();
+  for (const j of jobs.slice(0, 50)) {
+    if (!groups.has(j.pair_id)) groups.set(j.pair_id, []);
+    groups.get(j.pair_id).push(j);
+  }
+  const items = [];
+  for (const [pid, js] of groups) {
+    items.push(el("li", { class: "group", "data-group": pid, title: pid },
+      el("span", { class: "pair" }, pairName(pid)), el("span", { class: "hint" }, `${js.length} run${js.length > 1 ? "s" : ""}`)));
+    for (const j of js) {
+      items.push(el("li", { "data-job": j.id, "data-pair": j.pair_id, class: state.job === j.id ? "selected" : "",
+        onclick: () => openJob(j.id, true), title: outcomeOf(j).reason || "" },
+      el("span", { class: `status ${outcomeClass(j)}`, title: outcomeOf(j).reason }, outcomeText(outcomeOf(j))),
+      el("span", { class: "pair", title: j.parent ? `from job ${j.parent}` : "" }, (j.parent ? "\u21B3 " : "") + runKind(j)),
+      el("code", {}, j.id)));
+    }
+  }
+  $("#jobs").replaceChildren(...items);
   const cur = jobs.find((j) => j.id === state.job);
   if (cur) showJobStatus(cur);
+  fillCompare();
   return jobs;
 }
 
@@ -124,12 +146,14 @@ function landingJob(jobs) {
 // the server's one rule for what a job means (app/jobs/record.py Job.outcome): registered / not registered / ...
 function outcomeOf(job) { return job.outcome || { label: job.status, reason: job.error || "" }; }
 function outcomeClass(job) { return outcomeOf(job).label.replace(/ /g, "-"); }
+// "registered 0.97" / "uncertain 0.55" / "not registered 0.04": the label and the calibrated confidence
+function outcomeText(o) { return o.confidence == null ? o.label : `${o.label} ${Number(o.confidence).toFixed(2)}`; }
 
 function showJobStatus(job) {
   const st = $("#job-status");
   const o = outcomeOf(job);
-  st.textContent = o.label; st.className = `status ${outcomeClass(job)}`; st.title = o.reason;
-  const explain = ["not registered", "failed", "interrupted", "cancelled"].includes(o.label) && o.reason;
+  st.textContent = outcomeText(o); st.className = `status ${outcomeClass(job)}`; st.title = o.reason;
+  const explain = ["not registered", "uncertain", "failed", "interrupted", "cancelled"].includes(o.label) && o.reason;
   $("#job-error").textContent = explain ? `${o.label}: ${o.reason}` : "";
   $("#job-cancel").disabled = !(job.status === "queued" || job.status === "running");
   state.jobStatus = job.status; showExports();
@@ -151,6 +175,8 @@ async function openJob(id, push) {
   if (push) history.pushState({ job: id }, "", `/?job=${encodeURIComponent(id)}`);
   if (state.source) { state.source.close(); state.source = null; }
   state.job = id; state.losses = []; state.selectedIter = null; state.finished = false; state.jobStatus = null;
+  state.attention = { n: 0, kinds: {} };
+  state.jobInfo = null; showManual(null); $("#compare").hidden = true; $("#compare").replaceChildren(); $("#job-parent").replaceChildren();
   $("#job-empty").hidden = true; $("#job").hidden = false;
   $("#job-title").textContent = `job ${id}`;
   // nothing of the previous job may show as this one's (its badge read "registered" until the fetch came)
@@ -168,6 +194,8 @@ async function openJob(id, push) {
   }
   if (state.job !== id) return;  // another job was opened meanwhile (a click while the landing job loads)
   $("#job-title").textContent = `job ${id}: ${pairName(job.pair_id)}`;
+  state.jobInfo = job;
+  showParent(job); fillCompare();
   showJobStatus(job);
   try {
     const sc = await api(`/api/jobs/${id}/scene`);
@@ -214,6 +242,16 @@ function onEvent(type, d, seq) {
     text = `coarse pose (${d.method}): ${d.n_inliers} inliers`;
     if (d.kept === false) text += " - not kept (no tighter than its seed)";
   }
+  else if (type === "Attention") {
+    // one line for all the maps of a run: "attention: 13 maps (1 match, 3 self + 3 cross per cloud)"
+    const a = state.attention;
+    a.n += 1; (a.kinds[d.kind] = a.kinds[d.kind] || { n: 0, sides: new Set() }).n += 1; a.kinds[d.kind].sides.add(d.side);
+    const parts = Object.entries(a.kinds).map(([k, v]) => (v.sides.size > 1 ? `${v.n / v.sides.size} ${k}` : `${v.n} ${k}`));
+    const both = Object.values(a.kinds).some((v) => v.sides.size > 1);
+    text = `attention: ${a.n} map${a.n > 1 ? "s" : ""} (${parts.join(both ? " + " : ", ")}${both ? " per cloud" : ""})`;
+    const last = [...tl.children].find((li) => li.dataset.type === "Attention");
+    if (last) { last.textContent = text; return; }
+  }
   else if (type === "RenderViews") text = `${d.names.length} virtual cameras`;
   else if (type === "RefineStep") {
     state.losses.push({ it: d.iteration, total: d.loss_total, photo: d.loss_photo, geo: d.loss_geo,
@@ -225,7 +263,7 @@ function onEvent(type, d, seq) {
     text = "fine iterations: 1";
   } else if (type === "Finished") {
     const r = d.result || {};
-    text = `finished: ${r.success ? "registered" : "not registered"} (${r.reason || ""})`;
+    text = `finished: ${outcomeText(resultOutcome(r))} (${r.reason || ""})`;
     prog.value = 1;
     renderMetrics(r);
   } else if (type === "Failed") { text = `failed (${d.kind}): ${d.error}`; prog.value = 1; state.finished = true; drawLoss(); }
@@ -298,11 +336,23 @@ function drawLoss() {
 }
 
 // -- the result card ------------------------------------------------------------------------------------
+function resultOutcome(r) {
+  return { label: r.outcome || (r.success ? "registered" : "not registered"), confidence: r.confidence };
+}
+// what the confidence read (gegs/registration/confidence.py Evidence), in one line
+function evidenceText(e) {
+  const pc = (v) => `${Math.round(100 * v)}%`;
+  return [`${e.n_inliers} inliers (${(100 * e.inlier_ratio).toFixed(1)}%) in ${e.patches} patch pairs, spread ${Number(e.spread).toFixed(2)} m`,
+    `surface: ${pc(e.overlap)} on the target, ${pc(e.near1)} within 1 and ${pc(e.near3)} within 3 point spacings (${(100 * e.spacing).toFixed(1)} cm)`,
+    `next-best other pose ${pc(e.runner_up)} of this one`, `mean match score ${Number(e.score).toFixed(2)}`].join("; ");
+}
 function renderMetrics(r) {
   state.finished = true; drawLoss();
   const m = r.metrics || {}, c = m.coarse || {};
   const f = (v, d = 3) => (v == null || !isFinite(v) ? "-" : Number(v).toFixed(d));
-  const rows = [["outcome", `${r.success ? "registered" : "not registered"}: ${r.reason || ""}`]];
+  const rows = [["outcome", `${outcomeText(resultOutcome(r))}: ${r.reason || ""}`]];
+  const ev = (r.details || {}).evidence;
+  if (ev) rows.push(["evidence", evidenceText(ev)]);
   if (m.rre_deg != null) {
     rows.push(["RRE", `${f(m.rre_deg)} deg (coarse ${f(c.rre_deg)})`]);
     rows.push(["RTE", `${f(m.rte_m * 100)} cm (coarse ${f(c.rte_m * 100)})`]);
@@ -454,6 +504,132 @@ $("#job-rerun").addEventListener("click", async () => {
   try { const j = await api(`/api/jobs/${state.job}/rerun`, { method: "POST" }); await loadJobs(); openJob(j.id, true); } catch (e) { $("#job-error").textContent = e.message; }
 });
 
+// -- lineage, and one click to run the pair another way -----------------------------------------------
+function showParent(job) {
+  const p = $("#job-parent");
+  if (!job.parent) { p.replaceChildren(); return; }
+  const a = el("a", { href: `/?job=${encodeURIComponent(job.parent)}`, onclick: (ev) => { ev.preventDefault(); openJob(job.parent, true); } }, job.parent);
+  p.replaceChildren(job.init ? "refined from a manual start, from job " : "from job ", a);
+}
+
+async function submitFrom(job, config, extra = {}) {
+  const j = await api("/api/jobs", { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(Object.assign({ pair_id: job.pair_id, config, parent: job.id }, extra)) });
+  await loadJobs();
+  openJob(j.id, true);
+  return j;
+}
+
+// this job's pair and config, with one thing changed (a refine job's variant runs the whole pipeline again)
+async function runVariant(change) {
+  const job = state.jobInfo;
+  if (!job) return;
+  const config = Object.assign({}, job.config, change);
+  if (config.coarse === "none") delete config.coarse;
+  try { await submitFrom(job, config); } catch (e) { $("#job-error").textContent = `run: ${e.message}`; }
+}
+$("#job-run-fpfh").addEventListener("click", () => runVariant({ matcher: "fpfh" }));
+$("#job-run-ransac").addEventListener("click", () => runVariant({ coarse: "ransac" }));
+
+// -- manual alignment (the scene's gizmo and picked pairs: /api/jobs/{id}/scene/manual) ----------------
+const fmtT = (T) => (T || []).map((row) => row.map((v) => (v >= 0 ? " " : "") + Number(v).toFixed(4)).join(" ")).join("\n");
+
+function showManual(m) {
+  state.manual = m;
+  const on = !!(m && m.active);
+  $("#manual-refine").disabled = !on || !state.jobInfo;
+  $("#manual-pick").textContent = m && m.picking ? "stop picking" : "pick pairs";
+  $("#manual-pose").hidden = !on;
+  if (!m) { $("#manual-state").textContent = "off"; return; }
+  const parts = [on ? `manual pose (set by ${m.via})` : "off"];
+  if (on && m.error) parts.push(`vs ground truth RRE ${m.error.rre_deg.toFixed(2)} deg, RTE ${(100 * m.error.rte_m).toFixed(1)} cm`);
+  const n = m.picks.tgt.length;
+  if (n || m.picking) parts.push(`${n} pairs picked` + (m.pair_fit && m.pair_fit.rmse != null ? ` (fit RMSE ${(100 * m.pair_fit.rmse).toFixed(1)} cm)` : ""));
+  if (m.picking) parts.push(`click a ${m.next_pick === "src" ? "source" : "target"} point in the scene`);
+  $("#manual-state").textContent = parts.join("; ");
+  if (on) $("#manual-pose").textContent = fmtT(m.T);
+}
+
+async function refreshManual() {
+  const id = state.job;
+  if (!id || !state.jobInfo) return;
+  try { const m = await api(`/api/jobs/${id}/scene/manual`); if (state.job === id) showManual(m); } catch (_) { /* no scene yet */ }
+}
+
+async function manual(method, body) {
+  if (!state.job) return;
+  try {
+    showManual(await api(`/api/jobs/${state.job}/scene/manual`, { method,
+      headers: { "Content-Type": "application/json" }, body: body === undefined ? undefined : JSON.stringify(body) }));
+  } catch (e) { $("#job-error").textContent = `manual alignment: ${e.message}`; }
+}
+$("#manual-start").addEventListener("click", () => manual("POST", {}));
+$("#manual-pick").addEventListener("click", () => manual("POST", { picking: !(state.manual && state.manual.picking) }));
+$("#manual-end").addEventListener("click", () => manual("DELETE"));
+// a job on the same pair: the coarse stage off, the fine stage from the manual pose, linked to this job
+$("#manual-refine").addEventListener("click", async () => {
+  const job = state.jobInfo;
+  if (!job) return;
+  try {
+    const m = await api(`/api/jobs/${job.id}/scene/manual`);  // the pose as it is now (a drag just ended)
+    if (!m.active) { showManual(m); return; }
+    await submitFrom(job, Object.assign({}, job.config, { coarse: "none" }), { init: m.T });
+  } catch (e) { $("#job-error").textContent = `refine: ${e.message}`; }
+});
+
+// -- compare two runs of one pair (GET /api/jobs/{id}/compare, POST .../scene/compare) --------------------
+function fillCompare() {
+  const sel = $("#compare-with"), job = state.jobInfo;
+  if (!sel || !job) return;
+  const others = (state.jobs || []).filter((j) => j.pair_id === job.pair_id && j.id !== job.id);
+  const keep = sel.value;
+  sel.replaceChildren(el("option", { value: "" }, others.length ? "compare with..." : "no other run of this pair"),
+    ...others.map((j) => el("option", { value: j.id }, `${j.id} · ${runKind(j)} · ${outcomeText(outcomeOf(j))}`)));
+  if (others.some((j) => j.id === keep)) sel.value = keep;
+  $("#compare-go").disabled = !others.length;
+}
+
+function compareCard(d) {
+  const f = (v, k = 1, dd = 3) => (v == null || !isFinite(v) ? "-" : (k * Number(v)).toFixed(dd));
+  const a = d.a, b = d.b;
+  const stages = [...new Set([...Object.keys(a.timings), ...Object.keys(b.timings)])];
+  const rows = [["run", a.id, b.id], ["outcome", outcomeText(a.outcome), outcomeText(b.outcome)],
+    ["RRE (deg)", f(a.rre_deg), f(b.rre_deg)], ["RTE (cm)", f(a.rte_m, 100, 2), f(b.rte_m, 100, 2)],
+    ["RMSE (cm)", f(a.rmse_m, 100, 2), f(b.rmse_m, 100, 2)],
+    ["inliers", `${a.n_inliers ?? "-"} (${f(a.inlier_ratio, 100, 1)}%)`, `${b.n_inliers ?? "-"} (${f(b.inlier_ratio, 100, 1)}%)`],
+    ["matcher", `${a.matcher || "-"}, ${a.method || "-"}`, `${b.matcher || "-"}, ${b.method || "-"}`], ["start", a.start, b.start],
+    ...stages.map((k) => [`${k} (s)`, f(a.timings[k], 1, 2), f(b.timings[k], 1, 2)])];
+  const show = (which) => async () => {
+    try {
+      const sc = await api(`/api/jobs/${a.id}/scene/compare`, { method: "POST", headers: { "Content-Type": "application/json" },
+        body: JSON.stringify({ other: b.id, show: which }) });
+      showStepLabel(sc);
+      $("#compare-shown").textContent = which === "other" ? `showing ${b.id}'s final pose` : `showing ${a.id}'s final pose`;
+      if (which === "other") $("#step-label").textContent = `job ${b.id}: final pose (the other run; a step shows this run's again)`;
+    } catch (e) { $("#job-error").textContent = `compare: ${e.message}`; }
+  };
+  const diff = d.config_diff.length ? el("table", { class: "diff" }, el("tr", {}, el("th", {}, "config"), el("th", {}, a.id), el("th", {}, b.id)),
+    ...d.config_diff.map((r) => el("tr", { "data-key": r.key }, el("td", { class: "k" }, r.key),
+      el("td", {}, r.a == null ? "-" : (Array.isArray(r.a) ? "given" : String(r.a))),
+      el("td", {}, r.b == null ? "-" : (Array.isArray(r.b) ? "given" : String(r.b))))))
+    : el("div", { class: "hint" }, "the same config");
+  $("#compare").replaceChildren(
+    el("table", { class: "cards" }, ...rows.map(([k, x, y], i) => el("tr", { "data-k": k }, el(i ? "td" : "th", { class: "k" }, k), el(i ? "td" : "th", { class: "a" }, x), el(i ? "td" : "th", { class: "b" }, y)))),
+    diff,
+    el("div", { class: "switch" }, el("button", { id: "compare-show-a", onclick: show("this") }, "this run's pose"),
+      el("button", { id: "compare-show-b", onclick: show("other") }, `${b.id}'s pose`),
+      el("span", { id: "compare-shown", class: "hint" }, "")));
+  $("#compare-show-b").disabled = !b.transform;
+  $("#compare").hidden = false;
+}
+
+$("#compare-go").addEventListener("click", async () => {
+  const other = $("#compare-with").value;
+  if (!state.job || !other) return;
+  try { compareCard(await api(`/api/jobs/${state.job}/compare?other=${encodeURIComponent(other)}`)); }
+  catch (e) { $("#job-error").textContent = `compare: ${e.message}`; }
+});
+
 window.addEventListener("popstate", () => {
   const id = new URLSearchParams(location.search).get("job");
   if (id) openJob(id, false);
@@ -465,7 +641,7 @@ async function init() {
   const [, jobs] = await Promise.all([loadPairs(), loadJobs()]);
   const id = new URLSearchParams(location.search).get("job") || landingJob(jobs || []);
   if (id) openJob(id, false);
-  state.jobsTimer = setInterval(loadJobs, 1500);
+  state.jobsTimer = setInterval(() => { loadJobs(); refreshManual(); }, 1500);
 }
 init();
 

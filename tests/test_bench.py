@@ -268,6 +268,75 @@ def test_ray_gives_the_process_pool_numbers_and_survives_a_killed_worker(pair_di
     assert not [r for r in doc["rows"] if r["error"]] and _same(doc["rows"], doc_pool["rows"])
 
 
+# ----------------------------------------------------------------------------- the fast anchors (#22)
+ANCHORS = ["ransac_gicp", "kiss_matcher", "kiss_cicp", "kiss_gicp"]
+
+
+def test_fast_anchors_register_an_easy_pair_through_the_bench(pair_dir, tmp_path):
+    """small_gicp's GICP after FPFH + RANSAC, and KISS-Matcher's global registration alone and then colored
+    ICP / GICP, through ``runner.run`` like every method: each registers the 70%-overlap pair."""
+    pytest.importorskip("small_gicp")
+    pytest.importorskip("kiss_matcher")
+    refs = [r for r in resolve([str(pair_dir)]) if r.id.endswith("small_0")]
+    doc = R.run(refs, ANCHORS, json_path=tmp_path / "anchors.json", execute=R._Serial())
+    rows = {r["method"]: r for r in doc["rows"]}
+    assert list(rows) == ANCHORS
+    for m, r in rows.items():
+        assert not r["error"] and r["success"] and r["rre_deg"] < 5 and r["rte_m"] < 0.1, (m, r)
+        sec = r["seconds"]
+        assert set(sec) == {"model", "pose", "fine", "total"} and min(sec.values()) >= 0, (m, sec)
+        assert sec["total"] == pytest.approx(sec["model"] + sec["pose"] + sec["fine"])
+        assert (sec["fine"] > 0) == (m != "kiss_matcher"), (m, sec)
+    assert rows["ransac_gicp"]["extra"]["gicp"] == "small_gicp" and rows["kiss_gicp"]["extra"]["gicp"] == "small_gicp"
+    k = rows["kiss_matcher"]
+    assert k["reported_success"] is True and k["extra"]["kiss_valid"] and k["extra"]["kiss_inliers"] >= 3
+    assert 0 < k["ir"] <= 1 and k["n_corr"] >= 3 and k["seconds"]["model"] > 0 and k["seconds"]["pose"] > 0
+    # the three share one KISS-Matcher run: the same global pose's seconds and correspondences
+    assert all(rows[m]["seconds"]["pose"] == k["seconds"]["pose"] and rows[m]["n_corr"] == k["n_corr"]
+               for m in ("kiss_cicp", "kiss_gicp"))
+
+
+def test_generalized_icp_backends_agree_and_the_fallback_names_itself():
+    pytest.importorskip("small_gicp")
+    from gegs.baselines import generalized_icp
+    from gegs.data.synthetic import make_pair
+    from gegs.metrics import evaluate_pose
+
+    p = make_pair(overlap=0.7, seed=9330, width=160, height=120)
+    init = p.T_gt.copy()
+    init[:3, 3] += [0.03, -0.02, 0.02]  # 4 cm off
+    for backend, name in (("small_gicp", "small_gicp"), ("open3d", "open3d_generalized_icp")):
+        b = generalized_icp(p.src, p.tgt, init, backend=backend)
+        pm = evaluate_pose(b.T, p.T_gt, p.src.xyz, p.tgt.xyz)
+        assert b.method == name and pm.rte_m < 0.01 and pm.rre_deg < 0.5 and 0 < b.fitness <= 1, (backend, pm)
+
+
+def test_kiss_matcher_finding_nothing_or_crashing_never_ends_the_run(pair_dir, tmp_path, monkeypatch):
+    """Two planes (no usable FPFH): KISS-Matcher says invalid, the row has the identity and
+    reported_success False. Twenty scattered points: KISS-Matcher 1.0.2 segfaults, which kills only its
+    helper process: that pair's KISS rows carry the error, and the next pair runs on a new helper."""
+    pytest.importorskip("kiss_matcher")
+    from gegs.data.pairs import save_pair
+    from gegs.types import Pair, PointCloud
+
+    monkeypatch.setenv("GEGS_KISS_THREADS", "1")  # a repeatable KISS-Matcher for the invalid case
+    rng = np.random.default_rng(0)
+    plane = [PointCloud(np.c_[rng.random((5000, 2)) * 2, np.zeros(5000)], np.full((5000, 3), 0.5)) for _ in range(2)]
+    save_pair(tmp_path / "a_planes.npz", Pair(plane[0], plane[1], np.eye(4), {}, name="a_planes"))
+    tiny = [PointCloud(rng.random((20, 3)), np.full((20, 3), 0.5)) for _ in range(2)]
+    save_pair(tmp_path / "b_tiny.npz", Pair(tiny[0], tiny[1], np.eye(4), {}, name="b_tiny"))
+    refs = resolve([str(tmp_path / "a_planes.npz"), str(tmp_path / "b_tiny.npz"), str(pair_dir / "small_0.npz")])
+    doc = R.run(refs, ["kiss_matcher", "kiss_gicp"], json_path=tmp_path / "kiss.json", execute=R._Serial())
+    rows = {(r["pair"].split("/")[-1], r["method"]): r for r in doc["rows"]}
+    planes = rows[("a_planes", "kiss_matcher")]
+    assert not planes["error"] and planes["reported_success"] is False and np.allclose(planes["T"], np.eye(4))
+    assert rows[("a_planes", "kiss_gicp")]["reported_success"] is False
+    for m in ("kiss_matcher", "kiss_gicp"):
+        assert "KissMatcherCrashed" in rows[("b_tiny", m)]["error"] and "SIGSEGV" in rows[("b_tiny", m)]["error"]
+        good = rows[("small_0", m)]
+        assert not good["error"] and good["success"] and good["reported_success"] is True, good
+
+
 # ------------------------------------------------------------------------------------- CLI, report
 def test_cli_writes_the_report_and_names_a_bad_method(pair_dir, tmp_path):
     env = dict(os.environ, GEGS_DEBUG="")

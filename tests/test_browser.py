@@ -75,6 +75,13 @@ def _scene(base: str, job_id: str) -> dict:
     return httpx.get(f"{base}/api/jobs/{job_id}/scene", timeout=60).json()
 
 
+def _label(badge: str) -> str:
+    """A status badge less its confidence: "registered 0.97" -> "registered"."""
+    import re
+
+    return re.sub(r" \d\.\d\d$", "", badge)
+
+
 def _wait(pred, timeout: float = 30.0, what: str = "condition"):
     """Poll ``pred`` until it returns something truthy; a poll that raises (an HTTP timeout under load,
     a page mid-navigation) is retried too, and its last error is reported if time runs out."""
@@ -99,7 +106,7 @@ def test_job_page_scene_and_iteration_slider(browser, done_job):
     page.goto(f"{base}/?job={job_id}")
     page.wait_for_selector("#job:not([hidden])", timeout=30_000)
     assert job_id in page.inner_text("#job-title")
-    _wait(lambda: page.inner_text("#job-status") == "registered", what="the page to show the job registered")
+    _wait(lambda: _label(page.inner_text("#job-status")) == "registered", what="the page to show the job registered")
     # the SSE stream reached the page: the timeline lists the stages and the loss chart has points
     _wait(lambda: "finished: registered" in page.inner_text("#timeline"), what="the Finished event on the page")
     assert "coarse pose (lgr)" in page.inner_text("#timeline")
@@ -117,6 +124,13 @@ def test_job_page_scene_and_iteration_slider(browser, done_job):
         return img[:, : int(img.shape[1] * 0.55)]
 
     end = _wait(lambda: (a := _pixels(canvas)).std() > 5 and a, timeout=60, what="a non-blank WebGL canvas")
+    # viser's client notices ("Software WebGL rendering detected" in headless Chromium) keep off the data:
+    # bottom-left corner, narrow (they sat at the top-left, 20em wide, over the clouds)
+    notice = frame.locator(".mantine-Notifications-root")
+    if notice.count():
+        nb, fb = notice.first.bounding_box(), page.locator("#scene").bounding_box()
+        if nb and nb["height"] > 0:
+            assert nb["y"] > fb["y"] + 0.5 * fb["height"] and nb["width"] <= 0.41 * fb["width"], (nb, fb)
     time.sleep(1.0)
     end = left(_pixels(canvas))
     assert end.std() > 5, f"blank scene (pixel std {end.std():.2f})"
@@ -203,8 +217,8 @@ def test_upload_run_and_rerun_links(browser, done_job, tmp_path):
     page.wait_for_url("**/?job=*", timeout=30_000)
     new_job = page.url.split("job=")[1]
     assert new_job != job_id
-    ended = ("registered", "not registered", "failed")
-    _wait(lambda: page.inner_text("#job-status") in ended, timeout=120, what="the uploaded job to end")
+    ended = ("registered", "uncertain", "not registered", "failed")
+    _wait(lambda: _label(page.inner_text("#job-status")) in ended, timeout=120, what="the uploaded job to end")
     assert page.inner_text("#job-status") != "failed", page.inner_text("#job-error")
     job = httpx.get(f"{base}/api/jobs/{new_job}").json()
     assert job["config"]["fine"]["enabled"] is False and job["pair_id"] == pair_id
@@ -246,13 +260,16 @@ def test_a_pair_that_does_not_register_says_so(browser, done_job, tmp_path):
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(f"{base}/?job={jid}")
-    _wait(lambda: page.inner_text("#job-status") == "not registered", what="the header to say not registered")
+    _wait(lambda: _label(page.inner_text("#job-status")) == "not registered", what="the header to say not registered")
+    conf = job["outcome"]["confidence"]
+    assert conf is not None and conf < 0.1 and page.inner_text("#job-status") == f"not registered {conf:.2f}"
     assert "may not overlap" in page.inner_text("#job-error")
     # the pair's name, not its id, in the pipeline's events (and so in the scene and the recording)
     _wait(lambda: "pair a / b:" in page.inner_text("#timeline"), what="the pair's name in the timeline")
     assert page.inner_text("#job-error").startswith("not registered: ")
+    assert "evidence" in page.inner_text("#metrics") and "patch pairs" in page.inner_text("#metrics")
     item = page.locator(f"#jobs li[data-job='{jid}'] .status")
-    assert item.inner_text() == "not registered" and "may not overlap" in item.get_attribute("title")
+    assert _label(item.inner_text()) == "not registered" and "may not overlap" in item.get_attribute("title")
     assert not errors, errors
     time.sleep(1.0)
     page.screenshot(path=str(SCREENSHOTS / "job_not_registered.png"))

@@ -87,16 +87,21 @@ def test_no_overlap_ends_unsuccessful_with_a_reason(pairs_dir):
     assert seen[-1].type == "Finished"  # a result, not a crash
 
 
-def test_each_part_of_the_success_gate_can_refuse_a_pose(pairs_dir):
+def test_each_part_of_the_threshold_gate_can_refuse_a_pose(pairs_dir):
+    """The earlier rule, kept behind ``estimator.gate = 'thresholds'``."""
     pair = load_pair(pairs_dir / "icl_lr1_f0000_f0004_clean.npz")
     base = {"fine": {"enabled": False}, "matcher_fallback": False}  # one matcher's evidence, judged
-    res = Pipeline(RegistrationConfig.from_dict(base)).run(pair)
+    old = {"gate": "thresholds"}
+    res = Pipeline(RegistrationConfig.from_dict({**base, "estimator": old})).run(pair)
     assert res.success and res.details["inlier_patches"] >= 28 and res.details["overlap_score"] >= 0.3
+    assert res.confidence is None and res.outcome == "registered"
     patches = res.details["inlier_patches"]
-    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {"min_inlier_patches": patches + 1}})).run(pair)
+    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {**old, "min_inlier_patches": patches + 1}})
+                      ).run(pair)
     assert not strict.success and f"lie in {patches} superpoint patch pairs (need {patches + 1})" in strict.reason
+    assert strict.outcome == "not registered"
     np.testing.assert_allclose(strict.transform, res.transform)  # the pose is still reported
-    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {"min_overlap": 1.0}})).run(pair)
+    strict = Pipeline(RegistrationConfig.from_dict({**base, "estimator": {**old, "min_overlap": 1.0}})).run(pair)
     assert not strict.success and "too little overlap" in strict.reason
 
 
@@ -163,12 +168,14 @@ def test_thin_learned_evidence_falls_back_to_the_training_free_matcher():
 
     pair = make_pair(overlap=0.3, seed=9000)
     sink = {"point_matching": "sinkhorn"}
-    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "model": sink})).run(pair)
+    old = {"gate": "thresholds"}  # the fallback mechanism, under the rule whose refusal this pair is known for
+    res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "model": sink, "estimator": old})
+                   ).run(pair)
     assert res.success and res.details["matcher"] == "fpfh"
     assert "the learned one: inliers from too few places" in res.reason
     assert metrics.rre(res.transform, pair.T_gt) < 5 and metrics.rte(res.transform, pair.T_gt) < 0.1
     alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False,
-                                                   "model": sink})).run(pair)
+                                                   "model": sink, "estimator": old})).run(pair)
     assert not alone.success and alone.details["matcher"] == "learned"
 
 

@@ -11,6 +11,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from app.jobs.observers import EventRecorder, Observer
 from app.jobs.pipelines import PipelineCache
 from app.jobs.record import ACTIVE, Job, one_line, sanitize
@@ -78,23 +80,28 @@ class JobManager:
             t.start()
 
     # -- public -----------------------------------------------------------------------------------
-    def submit(self, pair_id: str, config: dict[str, Any] | None = None) -> Job:
-        """Queue a run. Raises ``ConfigError`` for a bad config and whatever ``pair_loader`` raises
-        (``KeyError`` for an unknown pair) before anything is queued."""
+    def submit(self, pair_id: str, config: dict[str, Any] | None = None, *, init: Any = None,
+               parent: str | None = None) -> Job:
+        """Queue a run. ``init``: a start pose (4x4, src -> tgt; the caller validated it) the pipeline gets
+        as ``Pipeline.run(init=...)``, for a config with ``coarse: 'none'``; ``parent``: the job it came
+        from (kept on the record). Raises ``ConfigError`` for a bad config and whatever ``pair_loader``
+        raises (``KeyError`` for an unknown pair) before anything is queued."""
         if self._closed:
             raise RuntimeError("the job manager is shut down")
         config = dict(config or {})
         # ConfigError for bad keys/values/device/matcher; no warm-up here: the request must answer at once
         check_config(resolve(config))
         pair = self.pair_loader(pair_id)
-        job = self.store.create(pair_id, config)
+        job = self.store.create(pair_id, config, init=None if init is None else np.asarray(init, float).tolist(),
+                                parent=parent)
         self._enqueue(job, pair)
         return job
 
     def rerun(self, job_id: str) -> Job:
-        """Queue a fresh job with ``job_id``'s pair and config (e.g. one marked "interrupted")."""
+        """Queue a fresh job with ``job_id``'s pair, config, start pose and parent (e.g. one marked
+        "interrupted")."""
         old = self.store.get(job_id)
-        return self.submit(old.pair_id, old.config)
+        return self.submit(old.pair_id, old.config, init=old.init, parent=old.parent)
 
     def get(self, job_id: str) -> Job:
         return self.store.get(job_id)
@@ -248,7 +255,9 @@ class JobManager:
                 extra = list(self.observers_factory(job)) if self.observers_factory is not None else []
                 try:
                     pipe = self.pipeline(job.config)
-                    result = pipe.run(pair, run_id=job.id, cancel=cancel, observers=[*extra, self._recorder(job)])
+                    init = None if job.init is None else np.asarray(job.init, np.float64)
+                    result = pipe.run(pair, init=init, run_id=job.id, cancel=cancel,
+                                      observers=[*extra, self._recorder(job)])
                 finally:
                     for obs in extra:
                         close = getattr(obs, "close", None)

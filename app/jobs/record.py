@@ -62,6 +62,8 @@ class Job:
     result: dict[str, Any] | None = None
     progress: int = 0  # events seen
     recording_complete: bool | None = None  # None until final; False when the recording may be cut short
+    init: list[list[float]] | None = None  # the start pose (4x4, src -> tgt) of a job that skips the coarse stage
+    parent: str | None = None  # the job it was started from (refine from a manual pose, a run with another matcher)
 
     @property
     def is_final(self) -> bool:
@@ -70,19 +72,24 @@ class Job:
     def to_json(self) -> dict[str, Any]:
         return sanitize(asdict(self))
 
-    def outcome(self) -> dict[str, str]:
-        """What a job means to the user, in one place (the page shows ``label`` and ``reason``):
-        'registered' / 'not registered' (ran, but the pose is not trusted: the result's reason) for a done
-        job, else 'failed' / 'interrupted' (with the error) / 'cancelled' / 'queued' / 'running'."""
+    def outcome(self) -> dict[str, Any]:
+        """What a job means to the user, in one place (the page shows ``label``, ``confidence`` and
+        ``reason``): 'registered' / 'uncertain' (refined, not trusted) / 'not registered' (the result's
+        reason; its calibrated ``confidence``) for a done job, else 'failed' / 'interrupted' (with the
+        error) / 'cancelled' / 'queued' / 'running'."""
         res = self.result if isinstance(self.result, dict) else {}
         if self.status == "done":
-            if res.get("success"):
-                return {"label": "registered", "reason": str(res.get("reason", ""))}
-            reason = str(res.get("reason", "no trustworthy pose"))
-            fine = (self.config or {}).get("fine", {})
-            if not isinstance(fine, dict) or fine.get("enabled", True):
-                reason += "; fine stage skipped: the coarse stage found no trustworthy pose"
-            return {"label": "not registered", "reason": reason}
+            conf = res.get("confidence")
+            conf = float(conf) if isinstance(conf, int | float) else None
+            label = res.get("outcome") or ("registered" if res.get("success") else "not registered")
+            if label not in ("registered", "uncertain", "not registered"):
+                label = "registered" if res.get("success") else "not registered"
+            reason = str(res.get("reason", "" if label == "registered" else "no trustworthy pose"))
+            if label == "not registered":
+                fine = (self.config or {}).get("fine", {})
+                if not isinstance(fine, dict) or fine.get("enabled", True):
+                    reason += "; fine stage skipped: the coarse stage found no trustworthy pose"
+            return {"label": label, "reason": reason, "confidence": conf}
         if self.status == "failed":
             label = "interrupted" if self.error == INTERRUPTED else "failed"
             return {"label": label, "reason": self.error or ""}

@@ -95,10 +95,11 @@ class JobStore:
             job.progress = len(offsets)
 
     # -- jobs -------------------------------------------------------------------------------------
-    def create(self, pair_id: str, config: dict[str, Any] | None = None) -> Job:
+    def create(self, pair_id: str, config: dict[str, Any] | None = None, *, init: list | None = None,
+               parent: str | None = None) -> Job:
         """A new queued job, on disk before it is listed; ``StorageError`` (and nothing left behind)
         when its files cannot be written."""
-        job = Job(id=new_job_id(), pair_id=pair_id, config=dict(config or {}))
+        job = Job(id=new_job_id(), pair_id=pair_id, config=dict(config or {}), init=init, parent=parent)
         try:
             self.dir(job.id).mkdir(parents=True, exist_ok=False)
             self.save(job)

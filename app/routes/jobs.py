@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, Field
 
 from app.routes.common import error, existing_job, host_of, manager
-from gegs.errors import ConfigError
+from gegs.errors import ConfigError, InputError, clip_token
 
 router = APIRouter(prefix="/api")
 
@@ -18,6 +18,8 @@ router = APIRouter(prefix="/api")
 class JobIn(BaseModel):
     pair_id: str
     config: dict[str, Any] = Field(default_factory=dict)
+    init: Any = None  # a 4x4 start pose (src -> tgt): the job runs the fine stage from it (coarse 'none')
+    parent: Any = None  # the id of the job this one was started from (same pair)
 
 
 APP_DEFAULTS: dict[str, Any] = {"fine": {"record_renders": True}}  # the debugger shows the renders
@@ -34,22 +36,62 @@ def with_app_defaults(config: dict[str, Any]) -> dict[str, Any]:
 
 def _server_side_only(config: dict[str, Any]) -> str | None:
     """Config a client may not set over HTTP: paths on the server (``model.weights`` would load any
-    file the server can read as a checkpoint). The shipped weights are what jobs use."""
-    model = config.get("model") if isinstance(config, dict) else None
-    if isinstance(model, dict) and model.get("weights") not in (None, ""):
-        return ("config model.weights: a client cannot choose files on the server; jobs use the shipped weights "
-                "(run `gegs register --config` locally for your own checkpoint)")
+    file the server can read as a checkpoint; ``estimator.confidence_model`` any file as a calibration).
+    The shipped files are what jobs use."""
+    for block, key, what in (("model", "weights", "the shipped weights"),
+                             ("estimator", "confidence_model", "the shipped confidence calibration")):
+        sub = config.get(block) if isinstance(config, dict) else None
+        if isinstance(sub, dict) and sub.get(key) not in (None, ""):
+            return (f"config {block}.{key}: a client cannot choose files on the server; jobs use {what} "
+                    "(run `gegs register --config` locally for your own file)")
     return None
+
+
+def _start_pose(body: JobIn, request: Request) -> tuple[dict[str, Any], Any, str | None]:
+    """(config, init, parent) of a submission, or ``InputError`` naming ``init`` / ``parent``: a start
+    pose must be a rigid 4x4 (:func:`app.scene.manual.parse_pose`) and runs with ``coarse: 'none'`` (set
+    when the config leaves it out; another estimator with it is a contradiction); ``coarse: 'none'`` needs
+    one; a parent is a known job of the same pair."""
+    from app.scene.manual import parse_pose
+
+    config = dict(body.config)
+    coarse = config.get("coarse")
+    init = None
+    if body.init is not None:
+        init = parse_pose(body.init, "init")
+        if coarse not in (None, "none"):
+            raise InputError("init", "a start pose runs the fine stage alone", expected="config.coarse 'none' or unset",
+                             got=f"config.coarse {clip_token(repr(coarse), 40)}")
+        config["coarse"] = "none"
+    elif coarse == "none":
+        raise InputError("init", "config.coarse 'none' (the fine stage alone) needs a start pose",
+                         expected="a 4x4 start pose", got="none")
+    parent = body.parent
+    if parent is not None:
+        if not isinstance(parent, str) or not 0 < len(parent) <= 64:
+            raise InputError("parent", "not a job id", expected="the id of an existing job", got=clip_token(repr(parent), 60))
+        try:
+            pj = manager(request).get(parent)
+        except KeyError:
+            raise InputError("parent", "unknown job", expected="the id of an existing job",
+                             got=clip_token(repr(parent), 60)) from None
+        if pj.pair_id != body.pair_id:
+            raise InputError("parent", "the parent job ran on another pair", expected=f"a job of pair {body.pair_id!r}",
+                             got=f"job {parent!r} of pair {clip_token(repr(pj.pair_id), 60)}")
+    return config, init, parent
 
 
 @router.post("/jobs", status_code=201)
 def submit_job(body: JobIn, request: Request):
+    """A job on ``pair_id`` with ``config`` (over the app's defaults); with ``init`` (a rigid 4x4) it
+    skips the coarse stage and refines from that pose; ``parent`` links it to the job it came from."""
     refused = _server_side_only(body.config)
     if refused:
         return error(422, refused)
     try:
-        job = manager(request).submit(body.pair_id, with_app_defaults(body.config))
-    except ConfigError as e:
+        config, init, parent = _start_pose(body, request)
+        job = manager(request).submit(body.pair_id, with_app_defaults(config), init=init, parent=parent)
+    except (ConfigError, InputError) as e:
         return error(422, str(e))
     except KeyError:
         return error(404, f"unknown pair {body.pair_id!r}")

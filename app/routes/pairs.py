@@ -1,5 +1,5 @@
 """Pair routes under ``/api``: list the pairs, upload one (two clouds, or one pair npz; the reader's
-errors name the upload, never the server's paths), delete an uploaded one."""
+errors name the upload, never the server's paths), delete an uploaded one, fit picked point pairs."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from starlette.datastructures import UploadFile
 
 from app.routes.common import error, pair_store
@@ -122,3 +123,22 @@ def delete_pair(pair_id: str, request: Request) -> dict[str, Any]:
     store.delete(pair_id)
     return {"id": pair_id, "deleted": True}
 
+
+
+class FitIn(BaseModel):
+    src: Any = None  # picked source points [[x, y, z], ...] (the source's own frame)
+    tgt: Any = None  # their target points, in the same order (the target's frame)
+
+
+@router.post("/pairs/{pair_id}/fit")
+def fit_picked_pairs(pair_id: str, body: FitIn, request: Request) -> Any:
+    """The rigid fit (src -> tgt) of 3-100 picked point pairs: ``{"T", "rmse", "residuals", "n"}``
+    (:func:`app.scene.manual.fit_pairs`, one Kabsch: ``gegs.geometry.rigid.kabsch``). 404 for an unknown
+    pair; 422 naming ``src`` / ``tgt`` for a bad list, unequal counts or degenerate picks (collinear)."""
+    from app.scene.manual import fit_pairs
+
+    pair_store(request).source(pair_id)  # KeyError -> 404
+    try:
+        return fit_pairs(body.src, body.tgt)
+    except InputError as e:
+        return error(422, str(e))

@@ -22,9 +22,10 @@ from fastapi.responses import HTMLResponse
 from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
 
-from app.routes.common import existing_job
+from app.routes.common import error, existing_job
 from app.scene.layers import COLOR_KEYS
-from gegs.errors import clip_token
+from app.scene.manual import fit_pairs
+from gegs.errors import InputError, clip_token
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api")
@@ -93,7 +94,82 @@ async def job_scene_colors(body: ColorsIn, request: Request, job=Depends(existin
     return _scene_json(request, scene)
 
 
+# -- manual alignment (app.scene.manual) -------------------------------------------------------------
+
+
+class ManualIn(BaseModel):
+    T: Any = None  # the manual pose, a rigid 4x4 (src -> tgt): what dragging the gizmo sets
+    pairs: Any = None  # {"src": [[x, y, z], ...], "tgt": [...]}: picked pairs, their rigid fit is the pose
+    picking: Any = None  # true / false: clicks in the scene pick pairs (source point, then target point)
+    clear_picks: Any = None  # true: forget the picked pairs
+
+
+async def _scene_with_clouds(request: Request, job) -> Any:
+    scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)
+    if not scene.steps:
+        raise HTTPException(409, f"job {job.id!r}: the scene has no clouds yet (the run has not loaded its pair)")
+    return scene
+
+
+@router.get("/jobs/{job_id}/scene/manual")
+async def job_scene_manual(request: Request, job=Depends(existing_job)) -> dict[str, Any]:
+    """The manual alignment: ``active``, the pose ``T`` (null when off), its ``error`` against the ground
+    truth when known, who set it (``via``: gizmo / api / pairs), the picked pairs and whether clicks pick."""
+    scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)
+    return await run_in_threadpool(scene.manual_state)
+
+
+@router.post("/jobs/{job_id}/scene/manual")
+async def job_scene_manual_set(body: ManualIn, request: Request, job=Depends(existing_job)):
+    """Start or move the manual alignment: ``T`` (a rigid 4x4), or ``pairs`` (3-100 picked pairs: their
+    rigid fit), or neither (the pose shown now); ``picking`` turns click picking on / off, ``clear_picks``
+    forgets the picks. 422 naming the field for bad input, 409 before the scene has its clouds."""
+    from app.scene.manual import parse_pose
+
+    for name in ("picking", "clear_picks"):
+        v = getattr(body, name)
+        if v is not None and not isinstance(v, bool):
+            return error(422, f"{name}: expected true or false, got {clip_token(repr(v), 40)}")
+    try:
+        if body.T is not None and body.pairs is not None:
+            raise InputError("T", "give either a pose or picked pairs, not both", expected="T or pairs", got="both")
+        T = None if body.T is None else parse_pose(body.T, "T")
+        pairs = body.pairs
+        if pairs is not None and (not isinstance(pairs, dict) or set(pairs) != {"src", "tgt"}):
+            raise InputError("pairs", "not picked pairs", expected='{"src": [[x, y, z], ...], "tgt": [...]}',
+                             got=clip_token(repr(sorted(pairs) if isinstance(pairs, dict) else pairs), 60))
+        if pairs is not None:
+            fit_pairs(pairs["src"], pairs["tgt"])  # validated before the scene is touched
+    except InputError as e:
+        return error(422, str(e))
+    scene = await _scene_with_clouds(request, job)
+    if body.clear_picks:
+        await run_in_threadpool(scene.clear_picks)
+    if pairs is not None:
+        await run_in_threadpool(scene.set_pairs, pairs["src"], pairs["tgt"])
+    elif T is not None or not (body.picking is not None or body.clear_picks):
+        await run_in_threadpool(functools.partial(scene.set_manual, T, via="api"))
+    if body.picking is not None:
+        await run_in_threadpool(scene.set_picking, body.picking)
+    return await run_in_threadpool(scene.manual_state)
+
+
+@router.delete("/jobs/{job_id}/scene/manual")
+async def job_scene_manual_end(request: Request, job=Depends(existing_job)) -> dict[str, Any]:
+    """Manual alignment off: the gizmo goes, the selected step shows again."""
+    scene = await run_in_threadpool(request.app.state.scenes.replay, job.id)
+    await run_in_threadpool(scene.end_manual)
+    return await run_in_threadpool(scene.manual_state)
+
+
 # -- the scene through the app's port ---------------------------------------------------------------
+
+
+# viser's client notices (e.g. "Software WebGL rendering detected", which headless and remote-desktop
+# browsers always show, autoClose off) sit at the top-left of the canvas, 20em wide, over the data: moved
+# to the bottom-left corner, narrower and quieter, still readable and dismissible
+NOTICE_CSS = ("<style id='gegs-notices'>.mantine-Notifications-root{top:auto!important;bottom:.5em!important;"
+              "width:15em!important;max-width:40%!important;opacity:.85;font-size:80%}</style>")
 
 
 @functools.lru_cache(maxsize=1)
@@ -101,7 +177,8 @@ def viser_client_html() -> str:
     import viser
 
     page = Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
-    return page.read_text(encoding="utf-8")
+    html = page.read_text(encoding="utf-8")
+    return html.replace("</head>", NOTICE_CSS + "</head>", 1)
 
 
 @router.get("/jobs/{job_id}/scene/view", response_class=HTMLResponse)

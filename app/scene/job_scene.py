@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from app.scene.history import Step, StepHistory, _finite, coarse_label
 from app.scene.layers import COLOR_KEYS, COLOR_MODES, LayersMixin
+from app.scene.manual import ManualMixin
 from app.scene.panels import PanelsMixin
 from gegs.events import (
     Attention,
@@ -47,7 +48,7 @@ def _quiet():
         yield
 
 
-class JobScene(LayersMixin, PanelsMixin):
+class JobScene(LayersMixin, PanelsMixin, ManualMixin):
     """A viser server showing one job; call it with events (it is a pipeline observer).
 
     Thread-safe: events arrive on the pipeline's (or a queue's) thread, GUI callbacks on viser's.
@@ -85,6 +86,7 @@ class JobScene(LayersMixin, PanelsMixin):
         self._gaussians: dict[str, SuperpointGaussians] = {}  # side -> its event (splats made on demand)
         self._home_view: tuple | None = None  # (eye, look_at, up) that fits the data
         self._match_keys: dict[str, tuple] = {}  # kind -> (filter, count) its line node was made for
+        self._init_manual()  # a pinned pose (manual alignment, a comparison) and the picked pairs
         self._build_gui()
         self._handles["src_frame"] = self.server.scene.add_frame("/src", show_axes=False)
 
@@ -145,13 +147,16 @@ class JobScene(LayersMixin, PanelsMixin):
             polished = ((get("details") or {}).get("fine") or {}).get("polish", {}).get("kept")
             self._add_step(self.history.final_step(T, bool(polished)))
         ok = bool(get("success", False))
+        label = get("outcome") or ("registered" if ok else "not registered")
+        conf = get("confidence")
+        label += f" {conf:.2f}" if isinstance(conf, int | float) else ""
         self.status = "done"
         metrics = get("metrics") or {}
         extra = ""
         if metrics.get("rre_deg") is not None:
             rte = metrics.get("rte_m")
             extra = f" RRE {metrics['rre_deg']:.3f} deg" + (f", RTE {100 * rte:.2f} cm." if rte is not None else ".")
-        self._md_status.content += f"\n\n**{'registered' if ok else 'not registered'}**: {get('reason', '')}.{extra}"
+        self._md_status.content += f"\n\n**{label}**: {get('reason', '')}.{extra}"
 
     def _on_Failed(self, ev: Failed) -> None:
         self._update_plot(force=True)
@@ -200,7 +205,7 @@ class JobScene(LayersMixin, PanelsMixin):
         if n >= 2:
             self.slider.max = n - 1
             self.slider.disabled = False
-        if show is not None:
+        if show is not None and self._pin is None:  # a pinned pose (manual, compared) stays until a step is picked
             self._show(show, move_slider=True)
 
     def _on_slider(self) -> None:
@@ -219,6 +224,9 @@ class JobScene(LayersMixin, PanelsMixin):
 
     def _show_now(self, k: int, move_slider: bool) -> None:
         k, step = self.history.show(k)
+        if self._pin is not None:  # a step picked: the manual (or compared) pose gives way
+            self._stop_manual()
+            self._pin = None
         if move_slider and int(self.slider.value) != k:
             self.slider.value = k
         frame = self._handles["src_frame"]
@@ -257,7 +265,10 @@ class JobScene(LayersMixin, PanelsMixin):
                     "residual": self.residual,
                     "picks": self.n_picks, "camera": self._camera(),
                     "matches_shown": self.matches_shown.value,
-                    "matches_count": {k: list(v) for k, v in self.matches_count.items()}}
+                    "matches_count": {k: list(v) for k, v in self.matches_count.items()},
+                    "pinned": None if self._pin is None else self._pin[1],
+                    "pinned_pose": None if self._pin is None else self._pin[0].tolist(),
+                    "manual": self.manual_state()}
 
     def close(self) -> None:
         with self._lock:

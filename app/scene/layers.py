@@ -128,7 +128,7 @@ class LayersMixin:
             return
         if self._tgt_tree is None:
             self._tgt_tree = cKDTree(tgt)
-        r = residual(src, self._tgt_tree, self.history.pose(), float(self.res_thresh.value), self.history.shown)
+        r = residual(src, self._tgt_tree, self._pose(), float(self.res_thresh.value), self.history.shown)
         self.residual = r.stats
         with self.server.atomic():
             h_src.colors = r.colors
@@ -206,7 +206,7 @@ class LayersMixin:
         if not len(ev.src_xyz):
             return
         keep = self._match_subset(ev)
-        T = self.history.pose()
+        T = self._pose()  # the shown step's, or a pinned one (app.scene.manual)
         a = np.asarray(ev.src_xyz, np.float64)[keep] @ T[:3, :3].T + T[:3, 3]
         seg = np.stack([a, np.asarray(ev.tgt_xyz, np.float64)[keep]], axis=1).astype(np.float32)
         old = self._handles.get(f"matches_{kind}")
@@ -269,11 +269,11 @@ class LayersMixin:
         return att.side if att.kind == "self" else other
 
     def _world(self, side: str, x: np.ndarray) -> np.ndarray:
-        """Superpoint centers of ``side`` in the scene's world (target) frame at the shown step."""
+        """Superpoint centers of ``side`` in the scene's world (target) frame at the shown step (or pose)."""
         x = np.asarray(x, np.float64)
         if side != "src":
             return x
-        T = self.history.pose()
+        T = self._pose()
         return x @ T[:3, :3].T + T[:3, 3]
 
     def _draw_attention(self) -> None:
@@ -312,7 +312,7 @@ class LayersMixin:
             elif len(seg):
                 self._put("att_lines", sc.add_line_segments("/attention/lines", seg, lc, thickness=3.0,
                                                             thickness_units="screen"), "attention")
-                self._put("att_keys", sc.add_point_cloud("/attention/keys", pts, pc, point_size=0.02 * self._scale,
+                self._put("att_keys", sc.add_point_cloud("/attention/keys", pts, pc, point_size=self._sp_disc(ks),
                                                          point_shape="circle", precision="float32"), "attention")
             order = np.argsort(-w, kind="stable")  # strongest first: the text lists keys by rank
             top = ", ".join(f"{int(keys[i])} ({w[i]:.3g})" for i in order[:5])  # 3 digits: match scores are ~1e-4
@@ -323,6 +323,16 @@ class LayersMixin:
                                     + (" ..." if len(keys) > 5 else "")
                                     + f"\n\nlegend: blue disc = the query; its {len(keys)} keys by rank, red = "
                                       f"strongest, yellow = weakest (colors span this query's weights, {spread})")
+
+    def _sp_disc(self, sp: np.ndarray) -> float:
+        """Attention disc size: half the superpoints' spacing (median nearest-neighbour distance), so
+        neighbouring keys stay apart whatever the scene's extent (a 30 m fragment or a 1 m tabletop)."""
+        if len(sp) < 2:
+            return 0.02 * self._scale
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(sp).query(sp, k=2)
+        return float(0.5 * np.median(d[:, 1]))
 
     def _start_pick(self, client) -> None:
         """The next click of ``client`` in the scene picks the query superpoint nearest to its ray (on the

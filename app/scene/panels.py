@@ -3,7 +3,8 @@ controls, the attention controls, and the renders panel (source | target | diffe
 
 :class:`PanelsMixin` is one part of :class:`app.scene.JobScene`; the callbacks it wires call the
 scene's other parts (``_on_slider``, ``fit_camera``, ``_apply_colors``, ``_apply_visibility``,
-``_redraw_matches``, ``_draw_attention``, ``_start_pick``).
+``_redraw_matches``, ``_draw_attention``, ``_start_pick``, and :mod:`app.scene.manual`'s ``set_manual``,
+``set_picking``, ``clear_picks``, ``end_manual``).
 """
 
 from __future__ import annotations
@@ -98,6 +99,20 @@ class PanelsMixin:
             self.pick = gui.add_button("pick in scene")
             self.pick.on_click(lambda ev: self._start_pick(ev.client))
             self._md_att = gui.add_markdown("")
+        with gui.add_folder("Manual alignment", expand_by_default=False):  # app.scene.manual
+            self._manual_btn = gui.add_button("move source (gizmo)",
+                                              hint="a gizmo on the source, starting at the pose shown: drag its "
+                                                   "arrows and rings; the page's 'refine from here' starts a job there")
+            self._manual_btn.on_click(lambda _: self.set_manual(None, via="gizmo"))
+            self._pick_btn = gui.add_button("pick pairs (on / off)",
+                                            hint="clicks pick a source point, then its target point; from 3 pairs "
+                                                 "on their rigid fit is the manual pose")
+            self._pick_btn.on_click(lambda _: self.set_picking(not self.picking))
+            self._clear_btn = gui.add_button("clear picks")
+            self._clear_btn.on_click(lambda _: self.clear_picks())
+            self._end_btn = gui.add_button("end manual alignment", hint="back to the step shown")
+            self._end_btn.on_click(lambda _: self.end_manual())
+            self._md_manual = gui.add_markdown(self._manual_text())
         self._renders_folder = gui.add_folder("Renders", expand_by_default=False)
         with self._renders_folder:
             self._md_renders = gui.add_markdown("renders appear with the fine stage")

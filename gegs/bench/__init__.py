@@ -4,7 +4,8 @@
 
 - :mod:`gegs.bench.sources`: dataset specs -> picklable pair recipes (npz pairs, RGB-D folders by overlap
   bin, synthetic bins, 3DMatch / 3DLoMatch / Color3DMatch scenes, KITTI odometry).
-- :mod:`gegs.bench.methods`: GeGS and its ablations, Open3D FPFH + RANSAC, + colored ICP, + GICP.
+- :mod:`gegs.bench.methods`: GeGS and its ablations, Open3D FPFH + RANSAC, + colored ICP, + GICP
+  (small_gicp); KISS-Matcher (:mod:`gegs.bench.kiss`), + the same ICPs.
 - :mod:`gegs.bench.runner`: one task per pair on a process pool, in-process or on Ray; resumable JSON.
 - :mod:`gegs.bench.summary`: IR, FMR, PIR, RR (RMSE and RRE/RTE), RRE, RTE, RMSE, seconds per stage,
   RANSAC sample sweep (Table 1), RR by overlap (Table 7).

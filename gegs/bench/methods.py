@@ -13,11 +13,18 @@ the baselines are the field's tools with their tutorials' settings (:mod:`gegs.b
 - ``gegs_no_polish``: without the final colored-ICP polish.
 - ``fpfh_ransac``: Open3D FPFH + RANSAC (global-registration tutorial).
 - ``ransac_cicp``: that, then Open3D multi-scale colored ICP (colored-registration tutorial).
-- ``ransac_gicp``: that, then GICP (small_gicp when installed, else Open3D's generalized ICP).
+- ``ransac_gicp``: that, then GICP (small_gicp when installed, else Open3D's generalized ICP; the row's
+  ``extra["gicp"]`` says which ran).
+- ``kiss_matcher``: KISS-Matcher's global registration (FasterPFH, ROBIN, GNC-TLS) at the same 5 cm voxel
+  (:mod:`gegs.bench.kiss`); ``kiss_cicp`` / ``kiss_gicp``: that, then the same colored ICP / GICP as
+  above. Their ``reported_success`` is KISS-Matcher's ``valid`` (False: it found no pose, the row's pose
+  is the identity); a pair on which KISS-Matcher crashes gets its rows with ``error`` set.
+  ``small_gicp`` and ``kiss_matcher`` install with ``pip install 'gegs[bench]'`` (or ``[dev]``).
 
 Seconds per stage (Table 2's split): ``model`` (features / network: GeGS's superpoints + matching,
-FPFH's voxelization + features), ``pose`` (the estimator: LGR or RANSAC, and eq. 6-9), ``fine``
-(GeGS's fine stage, or the ICP after RANSAC) and ``total``.
+FPFH's voxelization + features, KISS-Matcher's voxelization + FasterPFH by its own clocks), ``pose``
+(the estimator: LGR or RANSAC, and eq. 6-9; KISS-Matcher's matching, ROBIN and solver), ``fine`` (GeGS's
+fine stage, or the ICP after the global registration) and ``total``.
 """
 
 from __future__ import annotations
@@ -42,9 +49,10 @@ GEGS_SWITCHES: dict[str, dict[str, Any]] = {
     "gegs_no_photo": {"fine": {"photometric": "off"}},
     "gegs_no_polish": {"fine": {"polish": "none"}},
 }
-BASELINES = ("fpfh_ransac", "ransac_cicp", "ransac_gicp")
+BASELINES = ("fpfh_ransac", "ransac_cicp", "ransac_gicp", "kiss_matcher", "kiss_cicp", "kiss_gicp")
 METHODS = (*GEGS_SWITCHES, *BASELINES)
-DEFAULT_METHODS = ("gegs", "gegs_fpfh", "gegs_coarse", "gegs_no_gaussian", "fpfh_ransac", "ransac_cicp", "ransac_gicp")
+DEFAULT_METHODS = ("gegs", "gegs_fpfh", "gegs_coarse", "gegs_no_gaussian", "fpfh_ransac", "ransac_cicp", "ransac_gicp",
+                   "kiss_matcher", "kiss_gicp")
 SWEEP_SAMPLES = (5000, 2500, 1000, 500, 250)  # Table 1's sample counts
 
 
@@ -109,6 +117,7 @@ def _gegs_runner(method: str, config: dict | None) -> Callable[[Pair], MethodRun
             corr = (np.asarray(points.src, np.float64)[order], np.asarray(points.tgt, np.float64)[order])
         polish = r.details.get("fine", {}).get("polish", {})
         extra = {"matcher": r.details.get("matcher"), "reason": r.reason, "n_inliers": r.n_inliers,
+                 "confidence": r.confidence, "outcome": r.outcome,
                  "gaussian_kept": r.details.get("gaussian_registration", {}).get("kept"),
                  "photometric": r.details.get("fine", {}).get("photometric"), "polish_kept": polish.get("kept")}
         return MethodRun(np.asarray(r.transform), {
@@ -137,19 +146,58 @@ def _fpfh_ransac_once(pair: Pair):
     return res
 
 
-def _baseline_runner(method: str) -> Callable[[Pair], MethodRun]:
+_LAST_KISS: list = [None, None]  # [weakref to the pair, its KISS-Matcher result or the exception it raised]
+
+
+def _kiss_once(pair: Pair):
+    """KISS-Matcher of ``pair``, once for the three methods that start from it (a crash, once too)."""
+    import weakref
+
+    from gegs.bench.kiss import kiss_matcher
+
+    ref, res = _LAST_KISS
+    if ref is None or ref() is not pair:
+        try:
+            res = kiss_matcher(pair.src, pair.tgt)
+        except Exception as e:
+            res = e.with_traceback(None)  # (its frames would keep this pair's clouds alive)
+        _LAST_KISS[:] = [weakref.ref(pair), res]
+    if isinstance(res, Exception):
+        raise res
+    return res
+
+
+def _refine(method: str, pair: Pair, T: np.ndarray, sec: dict[str, float], extra: dict[str, Any]) -> np.ndarray:
+    """The refinement a baseline's name ends in (``_cicp``, ``_gicp``, none) from ``T``; its time under
+    ``fine``, which ICP ran in ``extra``."""
     from gegs.baselines import colored_icp, generalized_icp
 
+    if method.endswith("_cicp"):
+        b = colored_icp(pair.src, pair.tgt, T)
+    elif method.endswith("_gicp"):
+        b = generalized_icp(pair.src, pair.tgt, T)
+        extra["gicp"] = "small_gicp" if b.method == "small_gicp" else "open3d"
+    else:
+        return T
+    sec["fine"], extra["icp"], extra["icp_fitness"] = b.seconds, b.method, b.fitness
+    return b.T
+
+
+def _baseline_runner(method: str) -> Callable[[Pair], MethodRun]:
     def run(pair: Pair) -> MethodRun:
+        if method.startswith("kiss_"):
+            k = _kiss_once(pair)
+            sec = {"model": k.seconds_features, "pose": k.seconds - k.seconds_features, "fine": 0.0}
+            extra = {"kiss_valid": k.valid, "kiss_inliers": k.n_inliers, "kiss_rotation_inliers": k.n_rotation_inliers,
+                     "kiss_pruned": k.n_pruned,
+                     "kiss_clocks": k.clocks, "kiss_ipc_seconds": k.ipc_seconds, "kiss_threads": k.threads}
+            T = _refine(method, pair, k.T, sec, extra)
+            sec["total"] = sec["model"] + sec["pose"] + sec["fine"]
+            return MethodRun(T, sec, k.valid, k.correspondences, None, extra)
         ra = _fpfh_ransac_once(pair)
         sec = {"model": ra.seconds_features, "pose": ra.seconds - ra.seconds_features, "fine": 0.0}
-        T, extra = ra.T, {"ransac_fitness": ra.fitness}
-        if method == "ransac_cicp":
-            b = colored_icp(pair.src, pair.tgt, ra.T)
-            T, sec["fine"], extra["icp"] = b.T, b.seconds, b.method
-        elif method == "ransac_gicp":
-            b = generalized_icp(pair.src, pair.tgt, ra.T)
-            T, sec["fine"], extra["icp"] = b.T, b.seconds, b.method
+        extra = {"ransac_fitness": ra.fitness}
+        T = _refine(method, pair, ra.T, sec, extra)
         sec["total"] = sec["model"] + sec["pose"] + sec["fine"]
         return MethodRun(T, sec, None, ra.correspondences, None, extra)
 

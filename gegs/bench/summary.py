@@ -86,6 +86,32 @@ def rr_by_overlap(rows: list[dict], methods: list[str] | None = None) -> list[di
     return out
 
 
+def reliability(rows: list[dict]) -> list[dict[str, Any]]:
+    """The verdict against the truth, per method and bin (methods that report a confidence): runs, mean
+    confidence, the fraction correct (15 deg / 30 cm), correct poses called registered, wrong ones called
+    registered, and the expected calibration error (10 equal-width bins)."""
+    out = []
+    for m in dict.fromkeys(r["method"] for r in rows):
+        sel = [r for r in rows if r["method"] == m and not r.get("error")
+               and isinstance((r.get("extra") or {}).get("confidence"), int | float)]
+        for b in list(dict.fromkeys(r["bin"] for r in sel)) + ["all"]:
+            rs = [r for r in sel if b == "all" or r["bin"] == b]
+            if not rs or (b == "all" and len(rs) == len(sel) and len({r["bin"] for r in sel}) == 1):
+                continue
+            p = [float(r["extra"]["confidence"]) for r in rs]
+            y = [bool(r.get("success")) for r in rs]
+            said = [bool(r.get("reported_success")) for r in rs]
+            k = [min(int(v * 10), 9) for v in p]
+            ece = sum(abs(sum(p[i] for i in range(len(p)) if k[i] == c) / k.count(c)
+                          - sum(y[i] for i in range(len(p)) if k[i] == c) / k.count(c)) * k.count(c)
+                      for c in set(k)) / len(p)
+            good, bad = [s for s, ok in zip(said, y) if ok], [s for s, ok in zip(said, y) if not ok]
+            out.append({"method": m, "bin": b or "all pairs", "n": len(rs), "mean_confidence": sum(p) / len(p),
+                        "correct": sum(y) / len(y), "correct_called": sum(good) / len(good) if good else None,
+                        "wrong_called": sum(bad) / len(bad) if bad else None, "ece": ece})
+    return out
+
+
 def sweep_table(rows: list[dict]) -> list[dict[str, Any]]:
     """Table 1: RR (both flavours) per base method and RANSAC sample count (rows named ``m@ransacN``)."""
     out = []
@@ -127,4 +153,11 @@ def markdown_tables(rows: list[dict], methods: list[str] | None = None) -> str:
         lines += ["", "RR (15°/30cm) by overlap (Table 7):", "", "| overlap | method | n | RR |", "|---|---|---|---|"]
         lines += [f"| {100 * d['overlap_lo']:.0f}-{100 * d['overlap_hi']:.0f}% | {d['method']} | {d['n']} | "
                   f"{_pct(d['rr_rre_rte'])} |" for d in ov]
+    rel = reliability(rows)
+    if rel:
+        lines += ["", "The verdict against the truth (confidence: P(RRE < 15° and RTE < 30 cm)):", "",
+                  "| method | bin | n | mean confidence | correct | correct called registered | "
+                  "wrong called registered | ECE |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {d['method']} | {d['bin']} | {d['n']} | {d['mean_confidence']:.2f} | {_pct(d['correct'])} | "
+                  f"{_pct(d['correct_called'])} | {_pct(d['wrong_called'])} | {d['ece']:.3f} |" for d in rel]
     return "\n".join(lines)

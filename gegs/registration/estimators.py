@@ -36,6 +36,25 @@ class Estimate:
     method: str
     n_hypotheses: int
     overlap: float | None = None  # the verifier's score of T, when one was used
+    # the best rank among hypotheses that are a *different* pose (points moved > DISTINCT_M apart), over
+    # the chosen one's rank: near 1 = two poses explain the data about equally (an ambiguity), near 0 = one
+    # pose stands out. None when there was nothing to compare (fewer than two hypotheses).
+    runner_up: float | None = None
+
+
+DISTINCT_M = 0.3  # two poses are "different" when they move the source's matched points this far apart (RMS)
+
+
+def runner_up(Ts: np.ndarray, rank: np.ndarray, best: np.ndarray, best_rank: float, P: np.ndarray) -> float | None:
+    """The best ``rank`` among hypotheses ``Ts`` (H, 4, 4) whose pose differs from ``best`` (the source's
+    matched points ``P`` moved more than :data:`DISTINCT_M` apart, RMS), over ``best_rank``; 0 when every
+    hypothesis agrees with the best, None without hypotheses."""
+    if len(Ts) == 0 or best_rank <= 0:
+        return None
+    S = P[:: max(1, len(P) // 64)][:64]
+    d = S @ (Ts[:, :3, :3] - best[None, :3, :3]).transpose(0, 2, 1) + (Ts[:, None, :3, 3] - best[None, None, :3, 3])
+    distinct = np.sqrt((d * d).sum(2).mean(1)) > DISTINCT_M
+    return float(np.clip(rank[distinct].max() / best_rank, 0.0, 1.0)) if distinct.any() else 0.0
 
 
 def residuals(T: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -130,10 +149,13 @@ def _select(Ts, P, Q, w, tau, rounds, verify, method, agreement_weight: float = 
         keep_seed = rank[cand] > r_rank
         refined[keep_seed] = Ts[cand[keep_seed]]
         r_rank = np.maximum(r_rank, rank[cand])
-    best = refined[int(np.argmax(r_rank))]
+    b = int(np.argmax(r_rank))
+    best = refined[b]
     est = _scored_estimate(best, P, Q, tau, method, len(Ts))
     if verify is not None:
         est.overlap = float(verify(best))
+    est.runner_up = runner_up(np.concatenate([Ts, refined]), np.concatenate([rank, r_rank]), best,
+                              float(r_rank[b]), P)
     return est
 
 

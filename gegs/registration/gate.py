@@ -1,27 +1,53 @@
 """Whether a coarse pose can be trusted, read from the match evidence alone (no ground truth).
 
-The checks and their calibration (``benchmarks/success_gate.py``): enough inliers, a large enough
-inlier fraction, inliers from enough superpoint patch pairs (matches inside one patch pair agree with
-*some* pose almost always; agreement across many patches is evidence), and a pose that puts enough of
-the source on the target's surface (the verifier's overlap score). One stage object, built from the
-``estimator`` block, so the pipeline and the benchmark that calibrates it apply the same rule.
+Two rules, chosen by ``estimator.gate``:
+
+- ``'confidence'`` (default): a calibrated probability that the pose is correct (RRE < 15 deg and
+  RTE < 30 cm), :mod:`gegs.registration.confidence`; ``ok`` = confidence >= ``estimator.min_confidence``,
+  and the fine stage runs unless the confidence is below ``estimator.fine_min_confidence`` (a correct
+  low-overlap pose is refined even when it is not yet trusted).
+- ``'thresholds'``: the earlier fixed checks (``benchmarks/success_gate.py``): enough inliers, a large
+  enough inlier fraction, inliers from enough superpoint patch pairs and a pose that puts enough of the
+  source on the target's surface. It refuses low overlap by construction (30% of the source on the
+  target), which is why it is no longer the default.
+
+One stage object, built from the ``estimator`` block, so the pipeline and the benchmarks that calibrate
+it apply the same rule.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+
+from gegs.registration.confidence import ConfidenceModel, Evidence, gather
 
 
 @dataclass
 class Verdict:
     """ok: the coarse pose is trusted; reason: the evidence, in a sentence; patches: how many superpoint
-    patch pairs the inliers come from."""
+    patch pairs the inliers come from; confidence: P(pose correct) (None under the threshold rule or
+    when no coarse stage ran); run_fine: the fine stage should refine this pose; evidence: what the
+    confidence read."""
 
     ok: bool
     reason: str
     patches: int
+    confidence: float | None = None
+    run_fine: bool | None = None
+    evidence: Evidence | None = None
+
+    def __post_init__(self) -> None:
+        if self.run_fine is None:
+            self.run_fine = self.ok
+
+    @property
+    def outcome(self) -> str:
+        """'registered' (trusted), 'uncertain' (not trusted, but likely enough that the fine stage
+        refines it) or 'not registered'."""
+        return "registered" if self.ok else "uncertain" if self.run_fine else "not registered"
 
 
 def inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:
@@ -32,15 +58,36 @@ def inlier_patches(group: np.ndarray, inliers: np.ndarray) -> int:
 
 
 class SuccessGate:
-    """``gate(estimate, group)`` -> :class:`Verdict` (``group``: the matches' superpoint match per
-    correspondence)."""
+    """``gate(estimate, matches, src, tgt, matcher)`` -> :class:`Verdict` (``src``/``tgt``: the
+    :class:`~gegs.registration.superpoints.SuperpointCloud` s the matches index, own frames; ``matcher``:
+    whose matches, for its calibration)."""
 
-    def __init__(self, cfg) -> None:  # cfg: gegs.config.EstimatorConfig
-        self.cfg = cfg
+    def __init__(self, cfg, voxel: float) -> None:  # cfg: gegs.config.EstimatorConfig; voxel: preprocess.voxel
+        self.cfg, self.voxel = cfg, float(voxel)
+        self.model = ConfidenceModel.load(cfg.confidence_model or None) if cfg.gate == "confidence" else None
 
-    def __call__(self, est, group: np.ndarray) -> Verdict:
+    def __call__(self, est, matches, src, tgt, matcher: str) -> Verdict:
+        patches = inlier_patches(matches.group, est.inliers)
+        col = src.has_color and tgt.has_color
+        ev = gather(est, matches, patches, src.xyz, tgt.xyz, self.voxel, src.rgb if col else None,
+                    tgt.rgb if col else None)  # ~10 ms; the calibration reads it under either rule
+        if self.model is None:
+            return dataclasses.replace(self.thresholds(est, patches), evidence=ev)
         e = self.cfg
-        patches = inlier_patches(group, est.inliers)
+        p, pro, con = self.model(ev, matcher)
+        ok, fine = p >= e.min_confidence, p >= e.fine_min_confidence
+        # the reason names the strongest evidence either way (the largest term of the log-odds)
+        if ok:
+            reason = pro
+        elif fine:
+            reason = f"{con}, but {pro} (registered from confidence {e.min_confidence:.2f})"
+        else:
+            reason = f"{con}; the clouds may not overlap"
+        return Verdict(bool(ok), reason, patches, float(p), bool(fine), ev)
+
+    def thresholds(self, est, patches: int) -> Verdict:
+        """The fixed-threshold rule (``estimator.gate = 'thresholds'``)."""
+        e = self.cfg
         if est.n_inliers < e.min_inliers:
             return Verdict(False, f"too few inliers: {est.n_inliers} correspondences agree with the best pose "
                                   f"(need {e.min_inliers}); the clouds may not overlap", patches)
