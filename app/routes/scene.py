@@ -167,9 +167,10 @@ async def job_scene_manual_end(request: Request, job=Depends(existing_job)) -> d
 
 # viser's client notices (e.g. "Software WebGL rendering detected", which headless and remote-desktop
 # browsers always show, autoClose off) sit at the top-left of the canvas, 20em wide, over the data: moved
-# to the bottom-left corner, narrower and quieter, still readable and dismissible
+# to the bottom-left corner, narrower and quieter, one line (the title; its × dismisses it)
 NOTICE_CSS = ("<style id='gegs-notices'>.mantine-Notifications-root{top:auto!important;bottom:.5em!important;"
-              "width:15em!important;max-width:40%!important;opacity:.85;font-size:80%}</style>")
+              "width:15em!important;max-width:40%!important;opacity:.85;font-size:80%}"
+              ".mantine-Notifications-root .mantine-Notification-description{display:none}</style>")
 
 
 @functools.lru_cache(maxsize=1)

@@ -112,8 +112,16 @@ def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray,
                     float(est.runner_up or 0.0), score, color, r)
 
 
-def _phrase(name: str, e: Evidence) -> str:
-    """The evidence behind one feature, in words."""
+def _phrase(name: str, e: Evidence, pro: bool) -> str:
+    """The evidence behind one feature, in words (``pro``: it speaks for the pose)."""
+    if name == "runner_up":
+        if e.runner_up <= 0:
+            return "no other pose comes close"
+        return (f"the next-best different pose scores only {e.runner_up:.0%} of this one" if pro
+                else f"another pose scores {e.runner_up:.0%} of this one (an ambiguity)")
+    if name == "color":
+        return (f"the colors agree where the clouds touch ({e.color:.2f} RMS, 0-1 scale)" if pro
+                else f"the colors where the clouds touch differ by {e.color:.2f} RMS (0-1 scale)")
     return {
         "log_inliers": f"{e.n_inliers} inlier correspondences",
         "inlier_ratio": f"{e.inlier_ratio:.1%} of the correspondences agree with the pose",
@@ -124,10 +132,7 @@ def _phrase(name: str, e: Evidence) -> str:
         "near3": f"{e.near3:.0%} of the source lies within three point spacings of the target",
         "tight": (f"{e.near1 / e.near3:.0%} of the overlapping source sits within one point spacing"
                   if e.near3 > 0 else "no source point lies near the target"),
-        "runner_up": (f"another pose scores {e.runner_up:.0%} of this one" if e.runner_up > 0
-                      else "no other pose comes close"),
         "score": f"the matches' mean score is {e.score:.2f}",
-        "color": f"the colors where the clouds touch differ by {e.color:.2f} RMS (0-1 scale)",
     }[name]
 
 
@@ -212,7 +217,8 @@ class ConfidenceModel:
         m = self.models.get(matcher, self.models[self.default])
         x = e.features()
         t = m.terms(x)
-        return m(x), _phrase(m.features[int(np.argmax(t))], e), _phrase(m.features[int(np.argmin(t))], e)
+        return (m(x), _phrase(m.features[int(np.argmax(t))], e, True),
+                _phrase(m.features[int(np.argmin(t))], e, False))
 
 
 _FEATURES = tuple(Evidence(0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0).features())
