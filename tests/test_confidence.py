@@ -177,3 +177,30 @@ def test_a_refinement_that_slides_the_coarse_inliers_away_is_not_kept():
         assert res.details["fine"]["inliers_moved_m"] == pytest.approx(t)
         np.testing.assert_allclose(res.transform, make_T(t=[t, 0, 0]) if kept else np.eye(4))
         assert ("kept_coarse" in res.details["fine"]) is not kept
+
+
+def test_a_job_read_back_from_disk_is_listed_with_its_verdict(tmp_path):
+    """After a restart the job list has no results in memory (they are read lazily): its badges must still
+    say what each job ended as, also for job files written before the summary was kept."""
+    import shutil
+
+    from app.jobs.record import Job
+    from app.jobs.store import JobStore
+
+    store = JobStore(tmp_path)
+    job = store.create("p", {})
+    job.status, job.result = "done", {"success": True, "outcome": "registered", "confidence": 0.93, "reason": "r",
+                                      "transform": np.eye(4).tolist()}
+    store.save(job)
+    old = store.create("p", {})
+    old.status, old.result = "done", {"success": True, "reason": "old"}
+    store.save(old)
+    meta = json.loads((store.dir(old.id) / "job.json").read_text())
+    meta.pop("summary")  # a job file from before the summary
+    (store.dir(old.id) / "job.json").write_text(json.dumps(meta))
+    again = JobStore(tmp_path)
+    listed = {j.id: j.outcome() for j in again.list()}
+    assert listed[job.id] == {"label": "registered", "reason": "r", "confidence": 0.93}
+    assert listed[old.id]["label"] == "registered"
+    assert Job.from_json({**meta, "summary": None}).outcome()["label"] == "not registered"  # no verdict known
+    shutil.rmtree(tmp_path)

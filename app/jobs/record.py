@@ -62,6 +62,9 @@ class Job:
     result: dict[str, Any] | None = None
     progress: int = 0  # events seen
     recording_complete: bool | None = None  # None until final; False when the recording may be cut short
+    # the result's verdict (success, outcome, confidence, reason), kept in job.json: a job read back from
+    # disk is listed without its result (read lazily), and its badge must not fall back to "not registered"
+    summary: dict[str, Any] | None = None
     init: list[list[float]] | None = None  # the start pose (4x4, src -> tgt) of a job that skips the coarse stage
     parent: str | None = None  # the job it was started from (refine from a manual pose, a run with another matcher)
 
@@ -77,7 +80,7 @@ class Job:
         ``reason``): 'registered' / 'uncertain' (refined, not trusted) / 'not registered' (the result's
         reason; its calibrated ``confidence``) for a done job, else 'failed' / 'interrupted' (with the
         error) / 'cancelled' / 'queued' / 'running'."""
-        res = self.result if isinstance(self.result, dict) else {}
+        res = self.result if isinstance(self.result, dict) else self.summary if isinstance(self.summary, dict) else {}
         if self.status == "done":
             conf = res.get("confidence")
             conf = float(conf) if isinstance(conf, int | float) else None

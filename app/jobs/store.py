@@ -118,6 +118,8 @@ class JobStore:
             meta = job.to_json()
             result = meta.pop("result", None)
             meta["has_result"] = result is not None
+            if isinstance(result, dict):  # what the job list shows, without reading result.json back
+                meta["summary"] = {k: result.get(k) for k in ("success", "outcome", "confidence", "reason")}
             if result is not None and not (d / "result.json").is_file():
                 atomic_write(d / "result.json", dumps(result), mode=0o600)
             atomic_write(d / "job.json", dumps(meta), mode=0o600)
@@ -138,9 +140,17 @@ class JobStore:
         return job
 
     def list(self) -> list[Job]:
-        """All jobs, newest first."""
+        """All jobs, newest first. A done job read back from disk carries its verdict (``summary``) for
+        the list; job files written before the summary existed get it from ``result.json`` once."""
         with self._lock:
             jobs = list(self._jobs.values())
+        for job in jobs:
+            if job.status == "done" and job.result is None and job.summary is None:
+                try:
+                    res = json.loads((self.dir(job.id) / "result.json").read_text(encoding="utf-8"))
+                    job.summary = {k: res.get(k) for k in ("success", "outcome", "confidence", "reason")}
+                except (OSError, ValueError, AttributeError):
+                    job.summary = {}
         return sorted(jobs, key=lambda j: j.created, reverse=True)
 
     def rerun(self, job_id: str) -> Job:
