@@ -150,6 +150,7 @@ def test_oversize_413(server):
     assert httpx.get(server + "/api/health").status_code == 200
 
 
+@pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_job_poll_and_sse(server):
     r = httpx.post(server + "/api/jobs", json={"pair_id": "demo", "config": FAST}, timeout=60)
     assert r.status_code == 201, r.text

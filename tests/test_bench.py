@@ -220,6 +220,7 @@ def pool_run(serial_run, tmp_path_factory):
     return doc, tmp / "crashed"
 
 
+@pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_process_pool_gives_the_serial_numbers_and_retries_a_pair_whose_worker_died(serial_run, pool_run):
     _, _, doc = serial_run
     doc2, crashed = pool_run

@@ -237,6 +237,7 @@ def test_exposure_correction_beats_the_literal_loss_under_a_gain_and_offset():
     assert err["affine"][1] < 0.003, err
 
 
+@pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_adam_through_the_rasterizer_moves_the_flat_wall_by_color():
     """The paper's solver (A.1): Adam on the twist through the rasterizer's backward, photometric term on.
     On the flat wall (geometry leaves the slide free) it must move the pose by color: measured 2.0 deg /

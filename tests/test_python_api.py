@@ -298,6 +298,7 @@ def _python_api_blocks() -> list[str]:
     return blocks
 
 
+@pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_readme_python_api_examples_run_as_printed(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # they write target.ply and pair.npz
     ns: dict = {"__name__": "readme"}

@@ -115,6 +115,7 @@ def test_shipped_checkpoint_registers_a_shared_pair(shared_data, tmp_path):
 
 
 @pytest.mark.shared_data
+@pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_two_process_torchrun_equals_one_process_with_the_same_batch(tmp_path, shared_data):
     """``torchrun --nproc_per_node 2`` (gloo, CPU) with batch_size 2 splits each step's two pairs over the
     processes and sums their gradients: the same losses and the same weights as one process with
