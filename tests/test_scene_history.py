@@ -109,3 +109,11 @@ def test_the_history_imports_without_viser():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+
+def test_the_final_step_says_when_the_coarse_pose_was_kept():
+    h = StepHistory()
+    h.add(Step("fine iteration 7", _T(1.4), 7))
+    s = h.final_step(_T(1.0), polished=True, coarse_kept=True)  # the refinement slid off the matches
+    assert s.label == "final (the coarse pose: the refinement left the matches)" and s.T[0, 3] == 1.0

@@ -117,10 +117,12 @@ class StepHistory:
         """Whether a run's final pose ``T`` differs from the last step's (then it is one more step)."""
         return T is not None and bool(self.steps) and not np.allclose(np.asarray(T, np.float64), self.steps[-1].T)
 
-    def final_step(self, T: Any, polished: bool) -> Step:
-        """The run's final pose as a step (at the last step's fine iteration): the colored-ICP polish's
-        pose when it was kept, else the best iterate."""
-        label = "final (1 cm colored-ICP polish, kept)" if polished else "final (best iterate)"
+    def final_step(self, T: Any, polished: bool, coarse_kept: bool = False) -> Step:
+        """The run's final pose as a step (at the last step's fine iteration): the coarse pose when the
+        refinement slid off the matches (``details.fine.kept_coarse``), the colored-ICP polish's pose when
+        it was kept, else the best iterate."""
+        label = ("final (the coarse pose: the refinement left the matches)" if coarse_kept
+                 else "final (1 cm colored-ICP polish, kept)" if polished else "final (best iterate)")
         return Step(label, np.asarray(T, np.float64), self.steps[-1].iteration)
 
     def add_loss(self, iteration: int, total: Any, photo: Any, geo: Any) -> None:

@@ -144,8 +144,9 @@ class JobScene(LayersMixin, PanelsMixin, ManualMixin):
         get = (lambda k, d=None: res.get(k, d)) if isinstance(res, dict) else (lambda k, d=None: getattr(res, k, d))
         T = get("transform")
         if self.history.ends_elsewhere(T):
-            polished = ((get("details") or {}).get("fine") or {}).get("polish", {}).get("kept")
-            self._add_step(self.history.final_step(T, bool(polished)))
+            fine = (get("details") or {}).get("fine") or {}
+            polished = fine.get("polish", {}).get("kept")
+            self._add_step(self.history.final_step(T, bool(polished), coarse_kept=bool(fine.get("kept_coarse"))))
         ok = bool(get("success", False))
         label = get("outcome") or ("registered" if ok else "not registered")
         conf = get("confidence")
