@@ -291,13 +291,7 @@ def predict(model: ConfidenceModel, rows: list[dict]) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- report
-def ece(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
-    """Expected calibration error: the count-weighted |mean predicted - observed| over equal-width bins."""
-    if len(p) == 0:
-        return float("nan")
-    k = np.minimum((p * bins).astype(int), bins - 1)
-    return float(sum(abs(p[k == b].mean() - y[k == b].mean()) * (k == b).sum() for b in range(bins) if (k == b).any())
-                 / len(p))
+ece = metrics.expected_calibration_error
 
 
 def _rate(mask: np.ndarray, passed: np.ndarray) -> str:

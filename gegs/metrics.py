@@ -143,6 +143,16 @@ def inlier_ratio(
     return float(np.mean(r < threshold))
 
 
+def expected_calibration_error(p: Sequence[float], y: Sequence[bool], bins: int = 10) -> float:
+    """ECE of predicted probabilities ``p`` against outcomes ``y``: the count-weighted |mean predicted -
+    fraction observed| over ``bins`` equal-width bins of ``p`` (NaN for no predictions)."""
+    p, y = np.asarray(p, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if len(p) == 0:
+        return float("nan")
+    k = np.minimum((p * bins).astype(int), bins - 1)
+    return float(sum(abs(p[k == b].mean() - y[k == b].mean()) * (k == b).sum() for b in np.unique(k)) / len(p))
+
+
 def feature_matching_recall(irs: Sequence[float], eta: float = FMR_THRESHOLD) -> float:
     """Eq. 26: fraction of pairs whose inlier ratio is >= eta (0.05)."""
     a = np.asarray(irs, dtype=np.float64)

@@ -139,6 +139,15 @@ class Health:
         return max(self.times) if self.times else float("inf")
 
 
+@pytest.fixture(scope="module")
+def quiet_app(tmp_path_factory):
+    """A ``gegs-app`` on a fresh home without the live rerun viewer, shared by one test module:
+    yields (base URL, home)."""
+    home = tmp_path_factory.mktemp("home")
+    with running_app(home, env={"GEGS_RERUN_VIEWER": "0"}) as base:
+        yield base, home
+
+
 def assert_responsive(h: Health) -> None:
     """The server kept answering /api/health while the test did something hostile. A blocked event loop
     shows as seconds-long answers (a 25M-point inflate, a 3 MB body parsed on the loop: 1.5-6 s before the

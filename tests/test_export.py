@@ -9,7 +9,7 @@ import io
 import httpx
 import numpy as np
 import pytest
-from conftest import running_app, wait_done
+from conftest import wait_done
 
 from app.pairs import PairStore
 from gegs.data.pairs import save_pair
@@ -22,15 +22,8 @@ EXPORTS = ("transform.txt", "transform.npy", "source_aligned.ply", "merged.ply",
 
 
 @pytest.fixture(scope="module")
-def app_home(tmp_path_factory):
-    home = tmp_path_factory.mktemp("home")
-    with running_app(home, env={"GEGS_RERUN_VIEWER": "0"}) as base:
-        yield base, home
-
-
-@pytest.fixture(scope="module")
-def done(app_home):
-    base, home = app_home
+def done(quiet_app):
+    base, home = quiet_app
     r = httpx.post(base + "/api/jobs", json={"pair_id": "demo", "config": FAST}, timeout=60)
     assert r.status_code == 201, r.text
     job = wait_done(base, r.json()["id"], timeout=240)

@@ -10,7 +10,7 @@ import json
 import httpx
 import numpy as np
 import pytest
-from conftest import running_app, wait_done
+from conftest import wait_done
 
 from app.jobs import Job
 from app.scene.manual import fit_pairs
@@ -30,16 +30,9 @@ def rough(T_gt: np.ndarray, deg: float = 8.0, cm: float = 15.0) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    home = tmp_path_factory.mktemp("home")
-    with running_app(home, env={"GEGS_RERUN_VIEWER": "0"}) as base:
-        yield base, home
-
-
-@pytest.fixture(scope="module")
-def pair(server, tmp_path_factory):
+def pair(quiet_app, tmp_path_factory):
     """A small synthetic pair with ground truth, uploaded; and a second one (another pair)."""
-    base, _ = server
+    base, _ = quiet_app
     out = {}
     for name, seed in (("p", 9000), ("q", 9001)):
         p = make_pair(overlap=0.2, seed=seed, width=80, height=60)
@@ -52,9 +45,9 @@ def pair(server, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def two_runs(server, pair):
+def two_runs(quiet_app, pair):
     """Two done runs of pair p: the default matcher and the training-free one (fine stage off)."""
-    base, _ = server
+    base, _ = quiet_app
     pid, _ = pair["p"]
     ids = []
     for cfg in (FAST, {**FAST, "matcher": "fpfh"}):
@@ -100,8 +93,8 @@ def test_an_older_job_file_without_init_or_parent_still_loads():
     assert Job.from_json(json.loads(json.dumps(job.to_json()))).init is None
 
 
-def test_fit_route(server, pair):
-    base, _ = server
+def test_fit_route(quiet_app, pair):
+    base, _ = quiet_app
     pid, p = pair["p"]
     P = p.src.xyz[[0, 300, 900, 1500, 2500]].astype(float)
     r = httpx.post(f"{base}/api/pairs/{pid}/fit", json={"src": P.tolist(), "tgt": apply(p.T_gt, P).tolist()})
@@ -127,8 +120,8 @@ def test_fit_route(server, pair):
     _error(httpx.post(url, content=b"{not json", headers={"content-type": "application/json"}), 422)
 
 
-def test_a_job_with_a_start_pose_refines_from_it_and_links_its_parent(server, pair, two_runs):
-    base, home = server
+def test_a_job_with_a_start_pose_refines_from_it_and_links_its_parent(quiet_app, pair, two_runs):
+    base, home = quiet_app
     pid, p = pair["p"]
     parent = two_runs[0]
     start = rough(p.T_gt)
@@ -152,8 +145,8 @@ def test_a_job_with_a_start_pose_refines_from_it_and_links_its_parent(server, pa
     httpx.delete(f"{base}/api/jobs/{again['id']}")
 
 
-def test_bad_start_poses_and_parents_are_422_naming_the_field(server, pair, two_runs):
-    base, _ = server
+def test_bad_start_poses_and_parents_are_422_naming_the_field(quiet_app, pair, two_runs):
+    base, _ = quiet_app
     pid, p = pair["p"]
     qid, _ = pair["q"]
     T = p.T_gt.tolist()
@@ -182,8 +175,8 @@ def test_bad_start_poses_and_parents_are_422_naming_the_field(server, pair, two_
     assert before == {j["id"] for j in httpx.get(base + "/api/jobs").json()}  # nothing was queued by those
 
 
-def test_the_scene_manual_pose_and_its_bad_input(server, pair, two_runs):
-    base, _ = server
+def test_the_scene_manual_pose_and_its_bad_input(quiet_app, pair, two_runs):
+    base, _ = quiet_app
     pid, p = pair["p"]
     jid = two_runs[0]["id"]
     url = f"{base}/api/jobs/{jid}/scene/manual"
@@ -224,8 +217,8 @@ def test_the_scene_manual_pose_and_its_bad_input(server, pair, two_runs):
         _error(httpx.request(method, f"{base}/api/jobs/nope/scene/manual", json={}), 404, "nope")
 
 
-def test_compare_two_runs_of_one_pair_and_its_bad_input(server, pair, two_runs):
-    base, _ = server
+def test_compare_two_runs_of_one_pair_and_its_bad_input(quiet_app, pair, two_runs):
+    base, _ = quiet_app
     a, b = two_runs
     d = httpx.get(f"{base}/api/jobs/{a['id']}/compare", params={"other": b["id"]}, timeout=60).json()
     assert d["a"]["id"] == a["id"] and d["b"]["id"] == b["id"]

@@ -75,6 +75,11 @@ class Job:
     def to_json(self) -> dict[str, Any]:
         return sanitize(asdict(self))
 
+    @staticmethod
+    def summarize(result: dict[str, Any]) -> dict[str, Any]:
+        """The part of a result the job list shows (its verdict), kept in ``job.json``."""
+        return {k: result.get(k) for k in ("success", "outcome", "confidence", "reason")}
+
     def outcome(self) -> dict[str, Any]:
         """What a job means to the user, in one place (the page shows ``label``, ``confidence`` and
         ``reason``): 'registered' / 'uncertain' (refined, not trusted) / 'not registered' (the result's

@@ -119,7 +119,7 @@ class JobStore:
             result = meta.pop("result", None)
             meta["has_result"] = result is not None
             if isinstance(result, dict):  # what the job list shows, without reading result.json back
-                meta["summary"] = {k: result.get(k) for k in ("success", "outcome", "confidence", "reason")}
+                meta["summary"] = Job.summarize(result)
             if result is not None and not (d / "result.json").is_file():
                 atomic_write(d / "result.json", dumps(result), mode=0o600)
             atomic_write(d / "job.json", dumps(meta), mode=0o600)
@@ -148,7 +148,7 @@ class JobStore:
             if job.status == "done" and job.result is None and job.summary is None:
                 try:
                     res = json.loads((self.dir(job.id) / "result.json").read_text(encoding="utf-8"))
-                    job.summary = {k: res.get(k) for k in ("success", "outcome", "confidence", "reason")}
+                    job.summary = Job.summarize(res)
                 except (OSError, ValueError, AttributeError):
                     job.summary = {}
         return sorted(jobs, key=lambda j: j.created, reverse=True)

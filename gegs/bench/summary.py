@@ -101,10 +101,7 @@ def reliability(rows: list[dict]) -> list[dict[str, Any]]:
             p = [float(r["extra"]["confidence"]) for r in rs]
             y = [bool(r.get("success")) for r in rs]
             said = [bool(r.get("reported_success")) for r in rs]
-            k = [min(int(v * 10), 9) for v in p]
-            ece = sum(abs(sum(p[i] for i in range(len(p)) if k[i] == c) / k.count(c)
-                          - sum(y[i] for i in range(len(p)) if k[i] == c) / k.count(c)) * k.count(c)
-                      for c in set(k)) / len(p)
+            ece = metrics.expected_calibration_error(p, y)
             good, bad = [s for s, ok in zip(said, y) if ok], [s for s, ok in zip(said, y) if not ok]
             out.append({"method": m, "bin": b or "all pairs", "n": len(rs), "mean_confidence": sum(p) / len(p),
                         "correct": sum(y) / len(y), "correct_called": sum(good) / len(good) if good else None,
