@@ -55,7 +55,7 @@ from gegs import metrics  # noqa: E402
 from gegs.config import RegistrationConfig  # noqa: E402
 from gegs.data import shared_data_dir  # noqa: E402
 from gegs.geometry.neighbors import overlap_ratio  # noqa: E402
-from gegs.geometry.se3 import apply  # noqa: E402
+from gegs.geometry.se3 import displacement_rms  # noqa: E402
 from gegs.pipeline import Pipeline  # noqa: E402
 from gegs.registration.confidence import ConfidenceModel, Evidence, fit_logistic  # noqa: E402
 from gegs.types import Pair  # noqa: E402
@@ -197,8 +197,7 @@ def bin_of(o: float | None) -> str:
 
 def pose_rmse(T: np.ndarray, T_gt: np.ndarray, xyz: np.ndarray) -> float:
     """RMS distance between the source points moved by the estimate and by the truth (m)."""
-    x = xyz[:: max(1, len(xyz) // 5000)]
-    return float(np.sqrt(np.mean(np.sum((apply(T, x) - apply(T_gt, x)) ** 2, axis=1))))
+    return displacement_rms(T, T_gt, xyz[:: max(1, len(xyz) // 5000)])
 
 
 def pipelines(matchers: list[str]) -> dict[str, Pipeline]:

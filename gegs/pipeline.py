@@ -41,7 +41,7 @@ from gegs.events import (
     RenderViews,
     SuperpointGaussians,
 )
-from gegs.geometry.se3 import apply
+from gegs.geometry.se3 import apply, displacement_rms
 from gegs.registration.estimators import Estimate, Estimator
 from gegs.registration.fine_records import FineIteration
 from gegs.registration.gate import SuccessGate, Verdict
@@ -381,8 +381,7 @@ class Pipeline:
         if est is None or not np.any(est.inliers):
             return
         P = np.asarray(c.matches.src_xyz, dtype=np.float64)[np.asarray(est.inliers, bool)]
-        d = apply(np.asarray(result.transform), P) - apply(np.asarray(result.coarse_transform), P)
-        moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+        moved = displacement_rms(result.transform, result.coarse_transform, P)
         tau = self.config.estimator.inlier_threshold
         fine = result.details.setdefault("fine", {})
         fine["inliers_moved_m"] = moved

@@ -33,6 +33,18 @@ def apply(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     return out.astype(np.asarray(xyz).dtype, copy=False)
 
 
+
+def displacement_rms(Ts: np.ndarray, T: np.ndarray, xyz: np.ndarray) -> np.ndarray | float:
+    """How far apart two poses put the points ``xyz`` (N, 3): the RMS of ||Ts x - T x|| (m), for one pose
+    ``Ts`` (4, 4) -> float or a batch (B, 4, 4) -> (B,)."""
+    Ts, T = np.asarray(Ts, dtype=np.float64), np.asarray(T, dtype=np.float64)
+    x = np.asarray(xyz, dtype=np.float64)
+    one = Ts.ndim == 2
+    Ts = Ts[None] if one else Ts
+    d = x @ (Ts[:, :3, :3] - T[None, :3, :3]).transpose(0, 2, 1) + (Ts[:, None, :3, 3] - T[None, None, :3, 3])
+    r = np.sqrt((d * d).sum(2).mean(1))
+    return float(r[0]) if one else r
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: axis-angle vector (3,) -> rotation matrix."""
     w = np.asarray(w, dtype=np.float64).reshape(3)

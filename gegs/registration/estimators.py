@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gegs.geometry.rigid import kabsch, kabsch_batched
-from gegs.geometry.se3 import apply
+from gegs.geometry.se3 import apply, displacement_rms
 
 
 @dataclass
@@ -51,9 +51,7 @@ def runner_up(Ts: np.ndarray, rank: np.ndarray, best: np.ndarray, best_rank: flo
     hypothesis agrees with the best, None without hypotheses."""
     if len(Ts) == 0 or best_rank <= 0:
         return None
-    S = P[:: max(1, len(P) // 64)][:64]
-    d = S @ (Ts[:, :3, :3] - best[None, :3, :3]).transpose(0, 2, 1) + (Ts[:, None, :3, 3] - best[None, None, :3, 3])
-    distinct = np.sqrt((d * d).sum(2).mean(1)) > DISTINCT_M
+    distinct = displacement_rms(Ts, best, P[:: max(1, len(P) // 64)][:64]) > DISTINCT_M
     return float(np.clip(rank[distinct].max() / best_rank, 0.0, 1.0)) if distinct.any() else 0.0
 
 
