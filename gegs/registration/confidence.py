@@ -1,7 +1,7 @@
 """A calibrated confidence that a coarse pose is correct, from what inference has (no ground truth).
 
 "Correct" is the bench's registration criterion: RRE < 15 deg and RTE < 30 cm. The confidence is
-P(correct | evidence) from a logistic model per matcher, fitted by ``benchmarks/confidence.py`` on a
+P(correct | evidence) from a logistic model per matcher, fitted by ``benchmarks/success_gate.py`` on a
 calibration split (pairs with and without overlap, every overlap bin) and shipped as data
 (``gegs/weights/confidence.json``, its provenance inside). The evidence (:class:`Evidence`):
 
@@ -80,8 +80,7 @@ def spacing(tree: cKDTree, voxel: float) -> float:
 
 
 def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray, voxel: float,
-           src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None,
-           tgt_tree: cKDTree | None = None) -> Evidence:
+           src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None) -> Evidence:
     """The :class:`Evidence` of ``est`` (an :class:`~gegs.registration.estimators.Estimate`) on
     ``matches``; ``src_xyz`` (N, 3) / ``tgt_xyz`` (M, 3): the clouds the matches index (own frames), with
     their colors (N, 3) / (M, 3) in [0, 1] when known; ``voxel``: the grid they were subsampled on (the
@@ -98,7 +97,7 @@ def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray,
     if len(src) > SAMPLE:
         pick = np.random.default_rng(0).choice(len(src), SAMPLE, replace=False)
         src = src[pick]
-    tree = tgt_tree if tgt_tree is not None else cKDTree(np.asarray(tgt_xyz, dtype=np.float64))
+    tree = cKDTree(np.asarray(tgt_xyz, dtype=np.float64))
     r = spacing(tree, voxel)
     d, j = tree.query(apply(est.T, src), distance_upper_bound=3 * r)
     near = d <= r
