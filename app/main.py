@@ -99,25 +99,9 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
         app.state.scenes = scenes
         app.state.manager = JobManager(store, pair_loader=pairs.get, workers=workers, observers_factory=observers,
                                        max_seconds=job_timeout_s)
-        lines = []
-        tq = f"?token={token}" if token else ""
-        if not demo_job:  # build the default pipeline (weights, warm-up) now, not at the first job
-            threading.Thread(target=_prebuild, args=(app.state.manager, with_app_defaults({})), daemon=True,
-                             name="gegs-pipeline-prebuild").start()
-        if demo_job:
-            job = app.state.manager.submit("demo", with_app_defaults({}))
-            app.state.demo_job = job.id
-            if announce:
-                lines.append(f"  the demo pair is registering: {announce}/?job={job.id}{tq.replace('?', '&')}")
-        if announce and app.state.bench.runs:
-            lines.append(f"  benchmark runs ({', '.join(app.state.bench.runs)}): {announce}/bench{tq}")
-        if announce:
-            print(f"GeGS debugger ready: {announce}/{tq}", *lines, sep="\n", flush=True)
-            if token:
-                print("  (the link carries this server's access token: the first visit keeps it as a cookie)",
-                      flush=True)
-            if viewer is not None:
-                print(f"  live rerun viewer: {viewer.web_url()}", flush=True)
+        app.state.startup = {"pipeline": "building", "seconds": None}
+        threading.Thread(target=_start_up, args=(app, demo_job, announce, token), daemon=True,
+                         name="gegs-start-up").start()
         try:
             yield
         finally:
@@ -188,11 +172,39 @@ def create_app(home: Path | None = None, data: Path | None = None, workers: int 
     return app
 
 
-def _prebuild(manager: JobManager, config: dict) -> None:
+def _start_up(app: FastAPI, demo_job: bool, announce: str | None, token: str | None) -> None:
+    """Build the default pipeline (imports, weights, kernel loads) while the server already answers
+    ``/api/health``, then queue the demo job and print the "ready" line: "ready" means a job starts
+    at once, and the start-up is the server's, not the first job's (issue #22)."""
+    import time
+
+    t0 = time.perf_counter()
     try:
-        manager.pipeline(config)
-    except Exception:  # the first job will say what is wrong
+        pipe = app.state.manager.pipeline(with_app_defaults({}))
+        pipe.take_startup()  # paid here, before "ready": no job reports it
+        app.state.startup = {"pipeline": "ready", "seconds": round(time.perf_counter() - t0, 3)}
+    except Exception as e:  # the first job will say what is wrong
         log.exception("could not build the default pipeline at start-up")
+        app.state.startup = {"pipeline": f"failed: {one_line(e)}", "seconds": round(time.perf_counter() - t0, 3)}
+    lines = []
+    tq = f"?token={token}" if token else ""
+    if demo_job:
+        try:
+            job = app.state.manager.submit("demo", with_app_defaults({}))
+            app.state.demo_job = job.id
+            if announce:
+                lines.append(f"  the demo pair is registering: {announce}/?job={job.id}{tq.replace('?', '&')}")
+        except Exception as e:  # a full disk, say: the server still serves what it has
+            log.error("could not queue the demo job: %s", one_line(e))
+    if announce and app.state.bench.runs:
+        lines.append(f"  benchmark runs ({', '.join(app.state.bench.runs)}): {announce}/bench{tq}")
+    if announce:
+        print(f"GeGS debugger ready: {announce}/{tq}", *lines, sep="\n", flush=True)
+        if token:
+            print("  (the link carries this server's access token: the first visit keeps it as a cookie)", flush=True)
+        viewer = app.state.viewer
+        if viewer is not None:
+            print(f"  live rerun viewer: {viewer.web_url()}", flush=True)
 
 
 def _clean_tmp(home: Path) -> None:

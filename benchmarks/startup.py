@@ -1,13 +1,25 @@
-"""Cold-start and first-run timings (issue #14): this checkout vs an earlier revision, interleaved.
+"""Start-up, piece by piece, in a fresh clone and warm (issue #22).
 
-For each variant, from a cold process (3 repetitions, median wall time): ``gegs --help``,
-``gegs register PAIR --no-fine``, ``gegs register PAIR``; and, in one process, the stage timings of
-the first and the second registration of the same pair.
+Each variant runs one new Python process that imports and builds what ``gegs register`` needs, one
+piece at a time, timing each (in this order, so each line is what that piece adds):
 
-    python benchmarks/startup.py [--before REV] [--pair PAIR.npz]
+- ``python + gegs``: ``import gegs.cli`` (numpy and what the CLI itself needs);
+- ``torch``, ``open3d`` (its geometry and registration modules), ``numba``;
+- ``rasterizer kernels``: the fine stage's Numba kernels, loaded from their on-disk cache (compiled
+  first, where there is none: a fresh clone before set-up);
+- ``weights``: the learned matcher's checkpoint into its network;
+- ``pipeline (rest)``: what building the default :class:`gegs.pipeline.Pipeline` still adds;
+- the first and second registration of the pair in that process (``timings.total``) and the first
+  run's ``timings.startup`` (the one-time set-up the pipeline reports, 0 here: it was paid above).
 
-``--before`` (default a8b7353, the revision before the fix) is checked out into a temporary git
-worktree and put first on PYTHONPATH, so both variants run with the same interpreter and packages.
+Then the same as ``gegs register PAIR`` sees it: the wall time of a new process, against its own
+``timings.total``.
+
+Variants: ``fresh``: a new git worktree of HEAD (no ``__pycache__``, so no Numba cache: what a fresh
+clone has before ``scripts/setup.sh`` compiles the kernels); ``set-up``: the same worktree after
+``gegs warmup`` (what ``make demo`` / set-up leave behind); ``warm``: this checkout, run twice first.
+
+    python benchmarks/startup.py [--pair PAIR.npz] [--repeats 3] [--variants fresh,set-up,warm]
 """
 
 from __future__ import annotations
@@ -24,65 +36,97 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STAGES = r"""
-import json, sys
+PIECES = r"""
+import json, sys, time
+t0 = time.perf_counter(); out = {}
+def mark(k):
+    global t0
+    t = time.perf_counter(); out[k] = t - t0; t0 = t
+import gegs.cli; mark("python + gegs")
+import torch; mark("torch")
+import open3d, open3d.pipelines.registration; mark("open3d")
+import numba; mark("numba")
+from gegs.warmup import warm_up; warm_up(True); mark("rasterizer kernels")
+from gegs.config import RegistrationConfig
+from gegs.registration.learned import LearnedMatcher
+cfg = RegistrationConfig(); LearnedMatcher(cfg.model, cfg.superpoints.voxel); mark("weights")
 from gegs.data.pairs import load_pair
 from gegs.pipeline import Pipeline
+pipe = Pipeline(cfg); mark("pipeline (rest)")
 pair = load_pair(sys.argv[1])
-pipe = Pipeline()
-out = [pipe.run(pair).timings for _ in range(2)]
+r1 = pipe.run(pair).timings; r2 = pipe.run(pair).timings
+out["first run total"], out["first run startup"], out["second run total"] = r1["total"], r1.get("startup", 0.0), r2["total"]
 print(json.dumps(out))
 """
 
+ORDER = ["python + gegs", "torch", "open3d", "numba", "rasterizer kernels", "weights", "pipeline (rest)",
+         "first run startup", "first run total", "second run total"]
 
-def run(cmd: list[str], env: dict) -> float:
-    t = time.perf_counter()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=env["PYTHONPATH"])
-    if r.returncode not in (0, 3):
-        raise RuntimeError(f"{cmd}: {r.stderr[-500:]}")
-    return time.perf_counter() - t
+
+def pieces(tree: Path, pair: str) -> dict[str, float]:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    r = subprocess.run([sys.executable, "-c", PIECES, pair], env=env, cwd=tree, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(r.stderr[-800:])
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def register(tree: Path, pair: str) -> tuple[float, dict]:
+    """Wall time of ``gegs register PAIR`` in a new process, and that run's timings."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    with tempfile.TemporaryDirectory() as d:
+        js = Path(d) / "r.json"
+        t = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "gegs.cli", "register", pair, "--quiet", "--json", str(js)],
+                           env=env, cwd=tree, capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        if r.returncode not in (0, 3, 4):
+            raise RuntimeError(r.stderr[-800:])
+        return wall, json.loads(js.read_text())["timings"]
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--before", default="a8b7353")
-    ap.add_argument("--pair", default=str(ROOT.parent / "shared" / "data" / "pairs" / "7scenes_redkitchen_f0008_f0057.npz"))
+    ap.add_argument("--pair", default=None, help="default: the built-in demo pair")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variants", default="fresh,set-up,warm")
     args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp()) / "before"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tmp), args.before], check=True,
-                   capture_output=True)
-    for v, path in (("before", tmp), ("after", ROOT)):  # which code each variant really imports
-        r = subprocess.run([sys.executable, "-c", "import gegs; print(gegs.__file__)"], capture_output=True,
-                           text=True, cwd=path, env=dict(os.environ, PYTHONPATH=str(path)))
-        print(f"{v}: {r.stdout.strip()}")
+    pair = args.pair or str(next((ROOT / "gegs" / "data" / "assets").glob("*.npz")))
+    variants = args.variants.split(",")
+    rows: dict[str, dict[str, float]] = {}
+    walls: dict[str, list[tuple[float, dict]]] = {}
+    tmp = Path(tempfile.mkdtemp()) / "clone"
+    need_tree = any(v in ("fresh", "set-up") for v in variants)
+    if need_tree:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tmp), "HEAD"], check=True,
+                       capture_output=True)
     try:
-        variants = {"before": dict(os.environ, PYTHONPATH=str(tmp)), "after": dict(os.environ, PYTHONPATH=str(ROOT))}
-        cli = [sys.executable, "-c", "import sys; from gegs.cli import main; sys.exit(main())"]
-        cmds = {"gegs --help": ["--help"], "register --no-fine": ["register", args.pair, "--no-fine", "--quiet"],
-                "register": ["register", args.pair, "--quiet"]}
-        walls: dict = {v: {c: [] for c in cmds} for v in variants}
-        for _ in range(args.repeats):
-            for c, a in cmds.items():
-                for v, env in variants.items():
-                    walls[v][c].append(run(cli + a, env))
-        stages = {}
-        for v, env in variants.items():
-            r = subprocess.run([sys.executable, "-c", STAGES, args.pair], env=env, capture_output=True, text=True,
-                               cwd=env["PYTHONPATH"])  # python -c puts the cwd first on sys.path
-            stages[v] = json.loads(r.stdout.strip().splitlines()[-1])
-        print(f"| command (cold process, median of {args.repeats}) | before s | after s |")
-        print("|---|---|---|")
-        for c in cmds:
-            print(f"| `{c}` | {statistics.median(walls['before'][c]):.2f} | {statistics.median(walls['after'][c]):.2f} |")
-        keys = ["superpoints", "matching", "estimator", "gaussian_registration", "fine", "total", "startup"]
-        print("\n| variant | run | " + " | ".join(keys) + " |")
-        print("|---|---|" + "---|" * len(keys))
         for v in variants:
-            for k, t in enumerate(stages[v]):
-                print(f"| {v} | {k + 1} | " + " | ".join(f"{t.get(s, float('nan')):.2f}" for s in keys) + " |")
+            tree = ROOT if v == "warm" else tmp
+            if v == "set-up":
+                subprocess.run([sys.executable, "-m", "gegs.cli", "warmup"], cwd=tree, check=True, capture_output=True,
+                               env=dict(os.environ, PYTHONPATH=str(tree)))
+            if v == "warm":
+                pieces(tree, pair)
+            rows[v] = pieces(tree, pair)  # fresh: the first process compiles (this is the figure)
+            walls[v] = [register(tree, pair) for _ in range(args.repeats)]
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], capture_output=True)
+        if need_tree:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], capture_output=True)
+    print(f"pair {Path(pair).name}, {os.cpu_count()} cores\n")
+    print("| piece (s) | " + " | ".join(variants) + " |")
+    print("|---|" + "---|" * len(variants))
+    for k in ORDER:
+        print(f"| {k} | " + " | ".join(f"{rows[v].get(k, float('nan')):.2f}" for v in variants) + " |")
+    print(f"\n`gegs register PAIR`, new process, median of {args.repeats} (the fresh variant's first process "
+          "compiled above, so these load the cache it left):\n")
+    print("| variant | wall s | timings.total s | timings.startup s | wall - total s |")
+    print("|---|---|---|---|---|")
+    for v in variants:
+        w = statistics.median(x[0] for x in walls[v])
+        tot = statistics.median(x[1]["total"] for x in walls[v])
+        st = statistics.median(x[1].get("startup", 0.0) for x in walls[v])
+        print(f"| {v} | {w:.2f} | {tot:.2f} | {st:.2f} | {w - tot:.2f} |")
     return 0
 
 

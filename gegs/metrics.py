@@ -32,7 +32,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gegs.geometry.se3 import apply, invert, quat_from_R
 
@@ -66,6 +65,8 @@ def gt_correspondences(
     """Ground-truth correspondence set C*: source points whose nearest target point under ``T_gt``
     lies within ``radius``. Returns (src indices, tgt indices)."""
     src_in_tgt = _apply(T_gt, src_xyz)
+    from scipy.spatial import cKDTree  # here, not at import: `gegs register` pays 0.7 s for scipy.spatial
+
     d, j = cKDTree(np.asarray(tgt_xyz, dtype=np.float64)).query(
         src_in_tgt, k=1, distance_upper_bound=radius * (1 + 1e-9), workers=-1)
     keep = d <= radius
@@ -186,6 +187,8 @@ def patch_inlier_ratio(
         ps, pt = src_t[np.asarray(src_patches[a])], tgt[np.asarray(tgt_patches[b])]
         if len(ps) == 0 or len(pt) == 0:
             continue
+        from scipy.spatial import cKDTree
+
         d, _ = cKDTree(pt).query(ps, k=1, distance_upper_bound=threshold)
         hits += bool(np.any(np.isfinite(d)))
     return hits / len(matches)
@@ -265,6 +268,8 @@ def fitness(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, distance: float) ->
     tgt = np.asarray(tgt, dtype=np.float64)
     if len(src) == 0 or len(tgt) == 0:
         return 0.0, 0.0
+    from scipy.spatial import cKDTree
+
     dist, _ = cKDTree(tgt).query(apply(np.asarray(T, dtype=np.float64), src), k=1, distance_upper_bound=distance)
     hit = dist < distance
     n = int(hit.sum())

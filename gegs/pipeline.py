@@ -316,6 +316,13 @@ class Pipeline:
                                   est.method, run.timings, [], {}, details, confidence=c.verdict.confidence,
                                   outcome=c.verdict.outcome)
 
+    def take_startup(self) -> float:
+        """Claim the one-time set-up cost (seconds) so that no run reports it: a server that builds its
+        pipeline before it says "ready" paid it at start-up, not in the first job (issue #22)."""
+        with self._startup_lock:
+            s, self._startup = self._startup, 0.0
+        return s
+
     def _startup_timing(self, timings: dict[str, float]) -> None:
         """``timings["startup"]``: the one-time set-up (imports, weights, kernel loads) this pipeline did
         before its first run, outside ``total``; 0 on later runs."""

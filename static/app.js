@@ -635,8 +635,19 @@ window.addEventListener("popstate", () => {
   if (id) openJob(id, false);
 });
 
+// the server builds its pipeline (network weights, kernels) at start-up: say so until it is ready
+async function showHealth() {
+  try {
+    const h = await api("/api/health");
+    const st = (h.startup || {}).pipeline || "ready";
+    $("#version").textContent = `v${h.version}` + (st === "building" ? " · loading the network…" :
+      st.startsWith("failed") ? ` · start-up ${st}` : "");
+    if (st === "building") setTimeout(showHealth, 1000);
+  } catch (_) { /* offline */ }
+}
+
 async function init() {
-  try { const h = await api("/api/health"); $("#version").textContent = `v${h.version}`; } catch (_) { /* offline */ }
+  showHealth();
   try { const v = await api("/api/viewer"); state.viewer = v.rerun; } catch (_) { state.viewer = null; }
   const [, jobs] = await Promise.all([loadPairs(), loadJobs()]);
   const id = new URLSearchParams(location.search).get("job") || landingJob(jobs || []);

@@ -23,7 +23,8 @@ def test_health_and_page(server):
 
 
 def test_demo_flag_and_busy_port(tmp_path):
-    """`gegs-app --demo` (what `make demo` runs) announces the page of a demo job that then finishes;
+    """`gegs-app --demo` (what `make demo` runs) builds its pipeline, then announces the page of a demo job
+    that then finishes without start-up of its own;
     a second app on the same port exits 2 with one line saying so (no traceback)."""
     import os
     import re
@@ -50,6 +51,10 @@ def test_demo_flag_and_busy_port(tmp_path):
                 break
             time.sleep(0.3)
         assert job["status"] == "done" and job["pair_id"] == "demo", job
+        # the server built its pipeline before "ready" (issue #22): the demo job paid no start-up
+        health = httpx.get(f"http://127.0.0.1:{port}/api/health").json()
+        assert health["startup"]["pipeline"] == "ready" and health["startup"]["seconds"] > 0, health
+        assert job["result"]["timings"]["startup"] < 0.5, job["result"]["timings"]
         busy = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
         assert busy.returncode == 2 and "already in use" in busy.stderr and "Traceback" not in busy.stderr
     finally:

@@ -254,10 +254,14 @@ class JobManager:
                     pair = self.pair_loader(job.pair_id)
                 extra = list(self.observers_factory(job)) if self.observers_factory is not None else []
                 try:
+                    t0 = time.perf_counter()
                     pipe = self.pipeline(job.config)
+                    waited = time.perf_counter() - t0  # built it, or waited on the server's start-up build
                     init = None if job.init is None else np.asarray(job.init, np.float64)
                     result = pipe.run(pair, init=init, run_id=job.id, cancel=cancel,
                                       observers=[*extra, self._recorder(job)])
+                    # the start-up this job paid: its pipeline's build when it built it, else its wait
+                    result.timings["startup"] = max(result.timings.get("startup", 0.0), waited)
                 finally:
                     for obs in extra:
                         close = getattr(obs, "close", None)

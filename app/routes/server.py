@@ -13,8 +13,11 @@ router = APIRouter(prefix="/api")
 
 
 @router.get("/health")
-async def health() -> dict:  # async: answered on the event loop, never queued behind worker threads
-    return {"status": "ok", "version": gegs.__version__}
+async def health(request: Request) -> dict:  # async: answered on the event loop, never behind worker threads
+    """``startup``: the default pipeline's build at server start (``pipeline``: building / ready /
+    failed: why; ``seconds`` it took)."""
+    return {"status": "ok", "version": gegs.__version__,
+            "startup": getattr(request.app.state, "startup", {"pipeline": "building", "seconds": None})}
 
 
 @router.get("/viewer")

@@ -14,8 +14,16 @@
 Speed and accuracy targets live here, never in timed unit tests; ratios come from one run.
 """
 
-from gegs.bench.methods import DEFAULT_METHODS, METHODS, SWEEP_SAMPLES
-from gegs.bench.runner import load_results, run
-from gegs.bench.sources import PairRef, load, resolve
+from importlib import import_module
 
-__all__ = ["DEFAULT_METHODS", "METHODS", "SWEEP_SAMPLES", "PairRef", "load", "load_results", "resolve", "run"]
+# lazy: the CLI's parser reads gegs.bench.methods (numpy and gegs.types); the runner pulls scipy and
+# the metrics, which `gegs register` must not pay for at start-up
+_WHERE = {"DEFAULT_METHODS": "methods", "METHODS": "methods", "SWEEP_SAMPLES": "methods", "load_results": "runner",
+          "run": "runner", "PairRef": "sources", "load": "sources", "resolve": "sources"}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(import_module(f"gegs.bench.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'gegs.bench' has no attribute {name!r}")
