@@ -158,6 +158,14 @@ class FineConfig:
     photo_color: str = _f("normalized", choices=("normalized", "premultiplied"),
                           doc="eq. 10 compares each render's color divided by its opacity (default: a cloud's "
                               "edge is not texture) or the literal premultiplied render (fine._photo_color)")
+    photo_jacobian: str = _f("flow", choices=("flow", "render"),
+                             doc="the photometric term's Jacobian in the LM step: 'render', the exact derivative of "
+                                 "the rendered residuals (forward mode through the rasterizer, gegs.render.jvp; CPU); "
+                                 "'flow', the direct-alignment optical-flow model (eq. 14-17) with a finite-difference "
+                                 "image gradient, which comes out 0.62-0.91 of the true size at these view sizes "
+                                 "(steps too long). Default 'flow': with 'render' the LM steps point closer to the "
+                                 "finite-difference Gauss-Newton step, but from perturbed starts on 6 pairs the final "
+                                 "errors were the same and the stage 1.7x slower (issue #23 note); CUDA uses 'flow'")
     sigma_photo: float = _f(0.05, range=(1e-3, 1.0), doc="color residual scale")
     max_geo_points: int = _f(30_000, range=(100, 10_000_000), doc="source points per level in the geometric term (random subset)")
     huber: float = _f(1.0, range=(0.01, 100.0), doc="Huber threshold of the point-to-plane residual, in voxels")
@@ -226,7 +234,8 @@ class ModelConfig:
     embedding_table: int = _f(8192, range=(0, 65536),
                               doc="eq. 19/22-24 PE(x) W looked up in a table of this many samples of x (linearly "
                                   "interpolated; the N x N sin/cos were ~80% of the network's time: "
-                                  "embedding.tabulated); 0 = exact sinusoids")
+                                  "embedding.tabulated); 0 = exact sinusoids. Also an inference knob: a "
+                                  "checkpoint trained either way runs either way (the grids are not weights)")
     hue_encoding: str = _f("circular", choices=("circular", "scalar"),
                            doc="HSV color vector: (s cos 2 pi h, s sin 2 pi h, s, v) (hue is an angle) or the "
                                "scalar (h, s, v) that wraps at red (weights before issue #20)")

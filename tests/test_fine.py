@@ -217,6 +217,59 @@ def test_photometric_gradient_magnitudes_against_finite_differences(icl):
         assert cos(g, fd) > 0.9 and 0.5 < np.linalg.norm(g) / np.linalg.norm(fd) < 1.1, (seed, g, fd)
 
 
+@pytest.mark.parametrize("jacobian", ["flow", "render"])
+def test_photometric_refinement_converges_with_either_jacobian(icl, jacobian):
+    import dataclasses
+
+    T0 = perturb(icl.T_gt, np.random.default_rng(4), 4, 0.08)
+    cfg = dataclasses.replace(RegistrationConfig().fine, photometric="on", polish="none", photo_jacobian=jacobian)
+    res = F.refine(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, T0, cfg)
+    assert rre(res.T, icl.T_gt) < 0.05 and rte(res.T, icl.T_gt) < 0.002, (rre(res.T, icl.T_gt), rte(res.T, icl.T_gt))
+    assert any(it.loss_photo > 0 for it in res.iterations)
+
+
+def test_render_jacobian_steps_point_where_finite_difference_gauss_newton_points(icl):
+    """Photometric-only Gauss-Newton steps at the default view sizes (4 views, up to 96 px; the 2 cm level)
+    against the step from a central-difference Jacobian of the same residuals (weights, mask and exposure
+    fit held fixed; h = 1e-3): the exact render Jacobian (``photo_jacobian='render'``) points within a few
+    degrees of it and is closer in length than the direct-alignment flow model. Measured (issue #23): render
+    cos 0.986-0.999, length 1.07-1.17 x; flow cos 0.36-0.80, length 1.27-1.75 x. The render Jacobian's
+    remaining excess length is the hard 3-sigma / 1/255 cut-offs: finite differences see Gaussians crossing
+    them (a jump each), an analytic derivative of a fixed set of contributors cannot."""
+    import dataclasses
+
+    from gegs.registration.fine.color_correction import exposure
+    from gegs.registration.fine.render import _render
+
+    base = RegistrationConfig().fine
+    s = dataclasses.replace(base, levels=(0.02,), iterations=(1,), photometric="on", photo_levels="all")
+    lv = F.build_levels(icl.src.xyz, icl.src.rgb, icl.tgt.xyz, icl.tgt.rgb, s)[0]
+    for seed in range(3):
+        T = perturb(icl.T_gt, np.random.default_rng(seed), 1.0, 0.02)
+        ov = overlap_points(lv.src_xyz @ T[:3, :3].T + T[:3, 3], lv.tgt_xyz, 0.06, lv.tgt_tree)
+        views = overlap_views(ov, None, n_views=base.n_views, sigma=lv.render_sigma, max_size=base.max_image)
+        tr = F.target_render(lv, views, s)
+        I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device, True)
+        omega = np.exp(-s.gamma_d * np.abs(D_s - tr[2]) / lv.voxel) * ((A_s > 0.5) & (tr[1] > 0.5) & (D_s > 0) & (tr[2] > 0))
+        a, b = exposure(I_s, tr[0], omega, s.color_correction)
+        keep = omega > 1e-3
+
+        def res(xi, T=T, views=views, tr=tr, a=a, b=b, keep=keep):
+            img = _render(lv.gs_src, se3_exp(xi) @ T, views, s.device, True)[0]
+            return ((img * a[:, None, None, :] + b[:, None, None, :] - tr[0]) / s.sigma_photo)[keep].reshape(-1)
+
+        w = np.repeat(omega[keep], 3)
+        J = np.stack([(res(1e-3 * e) - res(-1e-3 * e)) / 2e-3 for e in np.eye(6)], 1)
+        ref = -np.linalg.solve((J * w[:, None]).T @ J, J.T @ (w * res(np.zeros(6))))
+        got = {}
+        for jac in ("render", "flow"):
+            _, H, g, _ = F.photometric_terms(lv, T, views, tr, dataclasses.replace(s, photo_jacobian=jac))
+            st = -np.linalg.solve(H, g)
+            got[jac] = (st @ ref / np.linalg.norm(st) / np.linalg.norm(ref), np.linalg.norm(st) / np.linalg.norm(ref))
+        assert got["render"][0] > 0.98 and 0.9 < got["render"][1] < 1.3, (seed, got)
+        assert got["render"][0] > got["flow"][0] and abs(got["render"][1] - 1) < abs(got["flow"][1] - 1), (seed, got)
+
+
 def test_exposure_correction_beats_the_literal_loss_under_a_gain_and_offset():
     """The flat wall (only color constrains the slide) with the source's exposure changed per channel
     (gain 1.3 / 0.8 / 1.1, offset +0.05 / -0.03 / 0): the affine correction of eq. 10 ends closer than the

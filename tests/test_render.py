@@ -230,6 +230,37 @@ def test_pose_gradient_numba_matches_dense(dtype):
     assert ((got - ref).abs().max() / ref.abs().max()).item() < tol, (got, ref)
 
 
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_forward_mode_render_equals_the_image_and_the_backward_pass(dtype):
+    """``rasterize_jvp`` (the fine stage's exact photometric Jacobian): the same image as the numba
+    render, and its six twist tangents contracted with random weights equal the gradient the rasterizer's
+    backward gives for that linear functional of rgb, alpha and depth (two views, one off-axis)."""
+    import numpy as np
+
+    from gegs.render.jvp import rasterize_jvp, twist_tangents
+
+    means, covs, colors, opac, vm, Ks, W, H = scene(n=300, views=2, seed=3)
+    npy = lambda t: t.numpy().astype(np.float64 if dtype == F64 else np.float32)  # noqa: E731
+    m, c = npy(means), npy(covs)
+    dm, dS = twist_tangents(m, c)
+    j = rasterize_jvp(m, c, npy(colors), npy(opac), npy(vm), npy(Ks), W, H, dm, dS)
+    ref = rasterize(*(t.to(dtype) for t in (means, covs, colors, opac, vm, Ks)), W, H, backend="numba")
+    assert np.abs(j.rgb - ref.rgb.numpy()).max() < 1e-6 and np.abs(j.alpha - ref.alpha.numpy()).max() < 1e-6
+    g = np.random.default_rng(1)
+    wr, wa, wd = g.normal(size=j.rgb.shape), g.normal(size=j.alpha.shape), g.normal(size=j.depth.shape)
+    xi = torch.zeros(6, dtype=F64, requires_grad=True)
+    T = torch.linalg.matrix_exp(_hat(xi))
+    out = rasterize(means @ T[:3, :3].T + T[:3, 3], T[:3, :3] @ covs @ T[:3, :3].T, colors, opac, vm, Ks, W, H,
+                    backend="numba")
+    ((out.rgb * torch.from_numpy(wr)).sum() + (out.alpha * torch.from_numpy(wa)).sum()
+     + (out.depth * torch.from_numpy(wd)).sum()).backward()
+    got = (np.einsum("vhwc,vhwcd->d", wr, j.d_rgb) + np.einsum("vhw,vhwd->d", wa, j.d_alpha)
+           + np.einsum("vhw,vhwd->d", wd, j.d_depth))
+    want = xi.grad.numpy()
+    assert np.abs(want).max() > 1.0
+    assert np.abs(got - want).max() / np.abs(want).max() < (1e-7 if dtype == F64 else 1e-3), (got, want)
+
+
 # ----------------------------------------------------------------------------------------------------
 # edge cases
 

@@ -150,3 +150,26 @@ def test_two_process_torchrun_equals_one_process_with_the_same_batch(tmp_path, s
     worst = max(float((wa[k] - wb[k]).abs().max()) for k in wa)
     assert worst < 1e-5, worst
     assert max(float((wa[k] - w1[k]).abs().max()) for k in wa) > 1e-4 or not np.allclose(la, l1)  # batch matters
+
+
+def test_the_shipped_weights_match_the_same_superpoints_with_the_embedding_table(shared_data):
+    """``model.embedding_table`` is an evaluation choice, not part of the weights: the shipped network
+    (trained with exact sinusoids) picks the same superpoint pairs from the table (its default now, the
+    cheaper path) as from the exact sinusoids, on a kitchen pair and on a room it never saw."""
+    from gegs.config import RegistrationConfig
+    from gegs.data.pairs import load_pair
+    from gegs.registration.learned import LearnedMatcher
+    from gegs.registration.superpoints import build_superpoints
+
+    for name in ("7scenes_redkitchen_f0008_f0057.npz", "icl_lr1_f0000_f0030_clean_pseudogt.npz"):
+        pair = load_pair(shared_data / "pairs" / name)
+        cfg = RegistrationConfig()
+        src, tgt = (build_superpoints(c, cfg.preprocess, cfg.superpoints) for c in (pair.src, pair.tgt))
+        got = {}
+        for n in (0, 8192):
+            cfg.model.embedding_table = n
+            lm = LearnedMatcher(cfg.model, cfg.superpoints.voxel)
+            assert lm.net.embedding.table == n
+            m = lm(src, tgt)
+            got[n] = set(zip(m.sp_src.tolist(), m.sp_tgt.tolist()))
+        assert len(got[0]) > 100 and len(got[0] & got[8192]) >= 0.97 * len(got[0]), (name, len(got[0] & got[8192]))

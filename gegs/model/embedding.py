@@ -121,12 +121,18 @@ class GSEmbedding(nn.Module):
         lin = lambda: LoRALinear(dim, dim, rank=lora_rank, alpha=lora_alpha)  # noqa: E731
         self.w_d, self.w_hd, self.w_gs, self.w_a = lin(), lin(), lin(), lin()
         self.norm = nn.LayerNorm(dim)
-        self.table = int(table)
         self.x_max = {**self.X_MAX, "a": math.pi / self.sigma_a}
-        if self.table:
-            for k, xm in self.x_max.items():
-                self.register_buffer(f"grid_{k}", sinusoidal(torch.linspace(0.0, xm, self.table), dim),
-                                     persistent=False)
+        self.use_table(table)
+
+    def use_table(self, n: int) -> None:
+        """Evaluate PE(x) W from an ``n``-sample table (0: exactly). Not part of the weights (the grids
+        are not saved), so a checkpoint trained either way runs either way: the shipped weights, trained
+        exactly, give the same superpoint matches with the table (tests/test_model.py) at less cost."""
+        self.table = int(n)
+        for k, xm in self.x_max.items():
+            grid = sinusoidal(torch.linspace(0.0, xm, self.table), self.dim) if self.table else None
+            dev = next(self.parameters()).device
+            self.register_buffer(f"grid_{k}", None if grid is None else grid.to(dev), persistent=False)
 
     def _pe(self, key: str, x: torch.Tensor, max_last: bool = False) -> torch.Tensor:
         proj = getattr(self, f"w_{key}")

@@ -26,8 +26,10 @@ class LearnedMatcher:
             raise ConfigError(f"config model.weights: {e}") from None
         # inference-time knobs come from the user's config; the architecture from the checkpoint
         for k in ("superpoint_top_k", "max_superpoint_matches", "point_threshold", "attention_top_k",
-                  "point_matching", "global_matches"):
+                  "point_matching", "global_matches", "embedding_table"):
             setattr(self.mcfg, k, getattr(mcfg, k))
+        if self.net.embedding is not None and self.net.embedding.table != self.mcfg.embedding_table:
+            self.net.embedding.use_table(self.mcfg.embedding_table)  # evaluation, not weights (issue #22)
         self.sp_voxel = sp_voxel
         self.device = device
 

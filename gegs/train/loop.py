@@ -369,8 +369,13 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
         init_cfg = checkpoint.model_config_from(ck["model_config"])
         net = build_model(dataclasses.replace(init_cfg, lora_rank=0))
         net.load_state_dict(ck["model"])
-        # the architecture comes from the checkpoint; the input ablation 'w/o color' may be switched on
-        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank, use_color=cfg.model.use_color)
+        # the architecture comes from the checkpoint; the input ablation 'w/o color' may be switched on,
+        # and the embedding's evaluation (table or exact sinusoids: no weights) is the config's
+        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank, use_color=cfg.model.use_color,
+                                        embedding_table=cfg.model.embedding_table)
+        if net.embedding is not None:
+            net.embedding.use_table(cfg.model.embedding_table)
+        n_trainable = sum(p.numel() for p in net.parameters())  # the checkpoint's network, not cfg.model's
         reg.model = cfg.model
     if cfg.lora_rank > 0:
         n_trainable = enable_lora(net, cfg.lora_rank, cfg.model.lora_alpha)

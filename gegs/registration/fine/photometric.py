@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from gegs.config import FineConfig
+from gegs.geometry.se3 import apply
 from gegs.registration.fine._photo_kernel import photometric_normal_equations
 from gegs.registration.fine.color_correction import exposure
 from gegs.registration.fine.levels import Level
@@ -36,7 +37,11 @@ from gegs.render.rasterize import rasterize
 
 
 def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig):
-    """Eq. 10 with affine exposure correction: (loss, H (6,6), g (6,), n_pixels)."""
+    """Eq. 10 with affine exposure correction: (loss, H (6,6), g (6,), n_pixels). The Jacobian is the
+    render's own (``photo_jacobian='render'``: :func:`_render_jacobian_terms`) or the direct-alignment
+    flow model ('flow', below)."""
+    if s.photo_jacobian == "render" and s.device == "cpu":
+        return _render_jacobian_terms(lv, T, views, tgt_render, s)
     I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device, s.photo_color == "normalized")
     I_t, A_t, D_t = tgt_render
     mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
@@ -52,6 +57,50 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
     loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
     # direct-alignment Jacobian (module docstring), accumulated per pixel and channel in one pass
     H, g = photometric_normal_equations(I_s, D_s, omega, r, views.Ks, views.viewmats, a, s.sigma_photo)
+    return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
+
+
+def _render_jacobian_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig):
+    """Eq. 10's Gauss-Newton terms with the exact Jacobian of the rendered residuals: the source render
+    and its derivative along the six twist directions in one forward-mode pass
+    (:func:`gegs.render.jvp.rasterize_jvp`), ``J = a dI/dxi / sigma_photo`` per pixel and channel, the
+    weights, overlap mask and exposure fit held fixed (as in the flow form). Why (issue #23): the flow
+    model's image gradient is a finite difference of a render whose Gaussians are about a pixel wide at
+    these view sizes, and came out 0.62-0.91 of the true derivative, so its LM steps were too long."""
+    from gegs.render.jvp import rasterize_jvp, twist_tangents
+
+    means, covs, cols, ops = lv.gs_src
+    R = T[:3, :3].astype(means.dtype)
+    m = apply(T, means).astype(means.dtype)
+    c = R @ covs @ R.T
+    dm, dS = twist_tangents(m, c)
+    jr = rasterize_jvp(m, c, cols, ops, views.viewmats.astype(np.float32), views.Ks.astype(np.float32),
+                       views.width, views.height, dm, dS)
+    A_s, D_s = jr.alpha, jr.depth
+    if s.photo_color == "normalized":  # I = rgb / alpha (render._photo_color), and its tangent
+        a_ = np.maximum(A_s, 1e-6)
+        I_s = jr.rgb / a_[..., None]
+        dI = (jr.d_rgb - I_s[..., None] * jr.d_alpha[..., None, :]) / a_[..., None, None]
+    else:
+        I_s, dI = jr.rgb, jr.d_rgb
+    I_t, A_t, D_t = tgt_render
+    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
+    scale = lv.voxel if s.depth_units == "voxel" else 1.0
+    omega = np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask  # stopped gradient
+    C = I_s.shape[-1]
+    a, b = exposure(I_s, I_t, omega, s.color_correction)
+    r = (I_s * a[:, None, None, :] + b[:, None, None, :] - I_t) / s.sigma_photo
+    n_pix = float(omega.sum())
+    if n_pix < 10:
+        return 0.0, np.zeros((6, 6)), np.zeros(6), 0
+    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
+    keep = omega > 1e-3
+    J = (dI[keep] * (a[np.nonzero(keep)[0]][:, :, None] / s.sigma_photo)).astype(np.float64)  # (P, C, 6)
+    w = omega[keep].astype(np.float64)
+    Jf = J.reshape(-1, 6)
+    wf = np.repeat(w, C)
+    H = (Jf * wf[:, None]).T @ Jf
+    g = Jf.T @ (wf * r[keep].reshape(-1))
     return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
 
 
