@@ -17,10 +17,14 @@ that do not overlap is not. Three steps, each resumable from its JSON:
      (ICL-NUIM, Open3D fragments), synthetic seeds >= 9000 (and 9100-9102, rooms where a slide along
      plain walls is ambiguous); no-overlap pairs: 7-Scenes frames >= 450 against far frames (< 1%
      overlap), against the ICL-NUIM / Open3D clouds, unrelated synthetic rooms (9100+ vs 9200+).
+   With ``--fine`` every pose is also refined (the fine stage, its rule-out at 0) and the row holds the
+   evidence read again at the refined pose, whether that pose is correct, and both poses.
 2. ``--fit ROWS.json --out FILE``: one logistic model per matcher on the select rows, the success
    threshold (the lowest at which at most 1% of wrong poses and no no-overlap pair pass, pooled over
    the matchers) and the fine stage's rule-out (the confidence 99% of correct poses reach), written
-   with their provenance (``gegs/weights/confidence.json`` is the shipped one).
+   with their provenance (``gegs/weights/confidence.json`` is the shipped one). On ``--fine`` rows also a
+   model of the evidence at the refined pose (``final_models``, what a result's confidence then is), the
+   threshold chosen on that confidence.
 3. ``--report ROWS.json [--model FILE]``: per matcher and overlap bin (>= 30%, 10-30%, below 10%,
    none): correct poses called registered, wrong poses called registered, no-overlap pairs called
    registered, the expected calibration error (ECE, 10 bins) and a reliability table (predicted vs
@@ -200,21 +204,34 @@ def pose_rmse(T: np.ndarray, T_gt: np.ndarray, xyz: np.ndarray) -> float:
     return displacement_rms(T, T_gt, xyz[:: max(1, len(xyz) // 5000)])
 
 
-def pipelines(matchers: list[str]) -> dict[str, Pipeline]:
+def pipelines(matchers: list[str], fine: bool = False) -> dict[str, Pipeline]:
+    """Coarse stage only, or (``fine``) with the fine stage refining every pose (the rule-out at 0), so a
+    row also holds the evidence at the refined pose (``details.evidence_final``)."""
     pipes = {}
     for m in matchers:
         cfg = RegistrationConfig()
-        cfg.matcher, cfg.fine.enabled, cfg.matcher_fallback = m, False, False
-        cfg.estimator.gate = "thresholds"  # the evidence is recorded either way; no model is needed to collect
+        cfg.matcher, cfg.fine.enabled, cfg.matcher_fallback = m, fine, False
+        if fine:  # the shipped model's verdict is recorded too; no row reads it
+            cfg.estimator.fine_min_confidence = 0.0
+        else:
+            cfg.estimator.gate = "thresholds"  # the evidence is recorded either way; no model is needed to collect
         pipes[m] = Pipeline(cfg)
     return pipes
 
 
-def collect(matchers: list[str], sources, path: Path, split: str) -> list[dict]:
-    """Rows (one per pair and matcher), saved to ``path`` as they come; pairs already there are skipped."""
+def _correct(T, pair) -> dict:
+    rre, rte = metrics.rre(T, pair.T_gt), metrics.rte(T, pair.T_gt)
+    rmse = pose_rmse(T, pair.T_gt, pair.src.xyz)
+    return {"rre": rre, "rte": rte, "rmse": rmse, "correct": bool(rre < 15 and rte < 0.3), "correct_rmse": bool(rmse < 0.2)}
+
+
+def collect(matchers: list[str], sources, path: Path, split: str, fine: bool = False) -> list[dict]:
+    """Rows (one per pair and matcher), saved to ``path`` as they come; pairs already there are skipped.
+    With ``fine`` each row also holds the refined pose's evidence and correctness (``*_final``) and both
+    poses (``T_coarse``, ``T_final``), so a later evidence can be read again without re-running."""
     rows = json.loads(path.read_text())["rows"] if path.is_file() else []
     done = {(r["pair"], r["matcher"]) for r in rows}
-    pipes = pipelines(matchers)
+    pipes = pipelines(matchers, fine)
     t0 = time.perf_counter()
     for k, (group, pair) in enumerate(sources):
         o = None
@@ -225,14 +242,18 @@ def collect(matchers: list[str], sources, path: Path, split: str) -> list[dict]:
             res = pipe.run(pair)
             row = {"split": split, "group": group, "pair": pair.name, "matcher": m, "overlap": o,
                    "bin": "none" if group.startswith("neg") else bin_of(o), "evidence": res.details["evidence"],
-                   "seconds": res.timings.get("total", 0.0)}
+                   "seconds": res.timings.get("total", 0.0), "T_coarse": np.asarray(res.coarse_transform).tolist()}
+            if fine:
+                row.update(evidence_final=res.details.get("evidence_final", res.details["evidence"]),
+                           T_final=np.asarray(res.transform).tolist())
             if pair.T_gt is not None:
-                rre, rte = metrics.rre(res.transform, pair.T_gt), metrics.rte(res.transform, pair.T_gt)
-                row.update(rre=rre, rte=rte, rmse=pose_rmse(res.transform, pair.T_gt, pair.src.xyz),
-                           correct=bool(rre < 15 and rte < 0.3))
-                row["correct_rmse"] = bool(row["rmse"] < 0.2)
+                row.update(_correct(res.coarse_transform, pair))
+                if fine:
+                    row.update({f"{k}_final": v for k, v in _correct(res.transform, pair).items()})
             else:
                 row.update(correct=False, correct_rmse=False)
+                if fine:
+                    row.update(correct_final=False, correct_rmse_final=False)
             rows.append(row)
         if k % 10 == 0:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -243,28 +264,47 @@ def collect(matchers: list[str], sources, path: Path, split: str) -> list[dict]:
 
 
 # -------------------------------------------------------------------------------------------------- fit
-def evidence(row: dict) -> Evidence:
-    return Evidence(**row["evidence"])
+def evidence(row: dict, final: bool = False) -> Evidence:
+    return Evidence(**row["evidence_final" if final else "evidence"])
 
 
-def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
-    names = list(evidence(rows[0]).features())
+def has_final(rows: list[dict]) -> bool:
+    """Rows collected with the fine stage (``--fine``): they hold the evidence at the refined pose."""
+    return bool(rows) and all("evidence_final" in r for r in rows)
+
+
+def _logistic_per_matcher(rows: list[dict], final: bool, l2: float) -> dict:
+    names = list(evidence(rows[0], final).features())
+    y_key = "correct_final" if final else "correct"
     models = {}
     for m in dict.fromkeys(r["matcher"] for r in rows):
         rs = [r for r in rows if r["matcher"] == m]
-        X = np.array([[evidence(r).features()[f] for f in names] for r in rs])
-        y = np.array([r["correct"] for r in rs], dtype=float)
+        X = np.array([[evidence(r, final).features()[f] for f in names] for r in rs])
+        y = np.array([r[y_key] for r in rs], dtype=float)
         models[m] = fit_logistic(X, y, names, l2=l2).__dict__
-    model = ConfidenceModel({"models": models, "default": "fpfh" if "fpfh" in models else next(iter(models)),
-                             "threshold": 0.5, "rule_out": 0.1})
-    p = predict(model, rows)
-    correct = np.array([r["correct"] for r in rows])
+    return models
+
+
+def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
+    """The coarse model per matcher (and, on ``--fine`` rows, the model of the evidence at the refined
+    pose); the success threshold on the confidence a user gets (the final one where there is one), the
+    rule-out on the coarse one (it decides whether the fine stage runs)."""
+    final = has_final(rows)
+    models = _logistic_per_matcher(rows, False, l2)
+    data = {"models": models, "default": "fpfh" if "fpfh" in models else next(iter(models)), "threshold": 0.5,
+            "rule_out": 0.1}
+    if final:
+        data["final_models"] = _logistic_per_matcher(rows, True, l2)
+    model = ConfidenceModel(data)
+    p = predict(model, rows, final)
+    correct = np.array([r["correct_final" if final else "correct"] for r in rows])
     neg = np.array([r["bin"] == "none" for r in rows])
     wrong = ~correct
     grid = np.round(np.arange(0.05, 1.0, 0.01), 2)
     ok = [t for t in grid if (p[wrong] >= t).mean() <= 0.01 and not (p[neg] >= t).any()]
     model.threshold = float(ok[0]) if ok else 0.99
-    model.rule_out = float(np.clip(np.percentile(p[correct], 1) if correct.any() else 0.1, 0.01, model.threshold))
+    p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
+    model.rule_out = float(np.clip(np.percentile(p0[c0], 1) if c0.any() else 0.1, 0.01, model.threshold))
     model.rule_out = float(np.floor(model.rule_out * 100) / 100)
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -274,8 +314,9 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
     model.provenance = {
         "fitted": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "by": "benchmarks/success_gate.py --fit",
         "rows": source, "commit": commit, "l2": l2, "criterion": "correct = RRE < 15 deg and RTE < 30 cm",
-        "threshold_rule": "lowest threshold at which <= 1% of wrong poses and no no-overlap pair pass (pooled)",
-        "rule_out_rule": "the 1st percentile of correct poses' confidence (the fine stage runs from there)",
+        "threshold_rule": "lowest threshold at which <= 1% of wrong poses and no no-overlap pair pass (pooled)"
+                          + ("; on the confidence at the refined pose (final_models)" if final else ""),
+        "rule_out_rule": "the 1st percentile of correct coarse poses' confidence (the fine stage runs from there)",
         "counts": {m: {"rows": sum(r["matcher"] == m for r in rows), "correct": sum(r["matcher"] == m and r["correct"]
                                                                                     for r in rows),
                        "no_overlap": sum(r["matcher"] == m and r["bin"] == "none" for r in rows)}
@@ -285,8 +326,8 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
     return model
 
 
-def predict(model: ConfidenceModel, rows: list[dict]) -> np.ndarray:
-    return np.array([model(evidence(r), r["matcher"])[0] for r in rows])
+def predict(model: ConfidenceModel, rows: list[dict], final: bool = False) -> np.ndarray:
+    return np.array([model(evidence(r, final), r["matcher"], final=final)[0] for r in rows])
 
 
 # ----------------------------------------------------------------------------------------------- report
@@ -298,14 +339,19 @@ def _rate(mask: np.ndarray, passed: np.ndarray) -> str:
 
 
 def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
-    out = [f"threshold {model.threshold:.2f} (success = confidence >= it), fine stage from {model.rule_out:.2f}"]
-    p_all = predict(model, rows)
+    """The tables of the confidence a user gets: at the refined pose on ``--fine`` rows with a model that
+    reads it (the pose and its correctness after the fine stage), else at the coarse pose."""
+    final = has_final(rows) and bool(model.final_models)
+    sfx = "_final" if final else ""
+    out = [f"threshold {model.threshold:.2f} (success = confidence >= it), fine stage from {model.rule_out:.2f}; "
+           f"the confidence at the {'refined' if final else 'coarse'} pose"]
+    p_all = predict(model, rows, final)
     for m in dict.fromkeys(r["matcher"] for r in rows):
         sel = np.array([r["matcher"] == m for r in rows])
         rs = [r for r in rows if r["matcher"] == m]
         p = p_all[sel]
-        y = np.array([r["correct"] for r in rs])
-        y2 = np.array([r["correct_rmse"] for r in rs])
+        y = np.array([r["correct" + sfx] for r in rs])
+        y2 = np.array([r["correct_rmse" + sfx] for r in rs])
         b = np.array([r["bin"] for r in rs])
         passed = p >= model.threshold
         out += [f"\n## {m} ({len(rs)} runs; correct = RRE < 15 deg and RTE < 30 cm)",
@@ -326,12 +372,12 @@ def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
             if k.any():
                 out.append(f"| {lo:.1f}-{hi:.1f} (mean {p[k].mean():.2f}) | {int(k.sum())} | {y[k].mean():.2f} |")
     if png:
-        _plot(rows, p_all, png)
+        _plot(rows, p_all, png, "correct" + sfx)
         out.append(f"\nreliability diagram: {png}")
     return "\n".join(out)
 
 
-def _plot(rows, p_all, png: str) -> None:
+def _plot(rows, p_all, png: str, key: str = "correct") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -341,7 +387,7 @@ def _plot(rows, p_all, png: str) -> None:
     ax.plot([0, 1], [0, 1], "k:", lw=1)
     for m in dict.fromkeys(r["matcher"] for r in rows):
         sel = np.array([r["matcher"] == m for r in rows])
-        p, y = p_all[sel], np.array([r["correct"] for r in rows if r["matcher"] == m])
+        p, y = p_all[sel], np.array([r[key] for r in rows if r["matcher"] == m])
         k = np.minimum((p * 10).astype(int), 9)
         xs = [p[k == b].mean() for b in range(10) if (k == b).any()]
         ys = [y[k == b].mean() for b in range(10) if (k == b).any()]
@@ -363,6 +409,8 @@ def main() -> int:
     ap.add_argument("--png", default="", help="--report: also draw the reliability diagram here")
     ap.add_argument("--quick", action="store_true", help="a fifth of the pairs (a smoke run, not a result)")
     ap.add_argument("--matchers", default="fpfh,learned")
+    ap.add_argument("--fine", action="store_true",
+                    help="--collect: refine every pose and record the evidence at the refined pose too")
     ap.add_argument("--parts", default=",".join(PARTS), help=f"--collect: which pairs ({', '.join(PARTS)})")
     args = ap.parse_args()
     matchers = args.matchers.split(",")
@@ -389,7 +437,7 @@ def main() -> int:
         files[split] = Path(args.json or f"out/gate_{split}{'_quick' if args.quick else ''}.json")
         parts = tuple(args.parts.split(","))
         src = (select_pairs if split == "select" else report_pairs)(root, args.quick, parts)
-        collect(matchers, src, files[split], split)
+        collect(matchers, src, files[split], split, args.fine)
     if args.collect:
         return 0
     model_path = Path(args.out or f"out/confidence{'_quick' if args.quick else ''}.json")

@@ -376,7 +376,24 @@ class Pipeline:
             result.transform = po.T
             result.details["fine"]["polish"] = {k: v for k, v in asdict(po).items() if k not in ("T", "T_candidate")}
         self._keep_the_matches(result, c)
+        self._judge_the_refined_pose(result, c)
         run.timings["fine"] = time.perf_counter() - t0
+
+    def _judge_the_refined_pose(self, result: RegistrationResult, c: Coarse) -> None:
+        """The gate's evidence read again at the fine stage's pose (``details.evidence_final``); where the
+        calibration has a model for it, the result's confidence and outcome are its (the coarse one stays
+        in ``details.coarse_confidence``): refinement can raise a rough correct pose and lower one that
+        stays loose."""
+        if c.estimate is None or self.gate.model is None:
+            return
+        e = self.config.estimator
+        verify = OverlapVerifier(c.src.xyz, c.tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
+        v = self.gate.final(result.transform, c.estimate, c.matches, c.src, c.tgt, c.matcher, e.inlier_threshold,
+                            verify)
+        result.details["evidence_final"] = v.evidence.to_json()
+        if v.confidence is not None:
+            result.details["coarse_confidence"] = result.confidence
+            result.success, result.reason, result.confidence, result.outcome = v.ok, v.reason, v.confidence, v.outcome
 
     def _keep_the_matches(self, result: RegistrationResult, c: Coarse) -> None:
         """The fine stage refines; it may not leave the pose the matches support. Where the refined pose

@@ -204,3 +204,39 @@ def test_a_job_read_back_from_disk_is_listed_with_its_verdict(tmp_path):
     assert listed[old.id]["label"] == "registered"
     assert Job.from_json({**meta, "summary": None}).outcome()["label"] == "not registered"  # no verdict known
     shutil.rmtree(tmp_path)
+
+
+def test_the_refined_pose_is_judged_by_its_own_model_when_the_calibration_has_one(tmp_path):
+    """The fine stage's pose is read again (``details.evidence_final``: its inliers, surface and colors);
+    a calibration with ``final_models`` makes that the result's confidence, and one whose final model
+    refuses everything turns a registered coarse pose into a refused one (the coarse confidence kept in
+    the details). The fit on rows collected with the fine stage writes such a model."""
+    import success_gate as sg
+
+    pair = _demo()
+    res = Pipeline(RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"iterations": [2, 2, 2]}})).run(pair)
+    ev0, ev1 = Evidence(**res.details["evidence"]), Evidence(**res.details["evidence_final"])
+    assert ev1.near1 >= ev0.near1 and ev1.n_inliers > 50  # refined, the source sits at least as tightly
+    assert "coarse_confidence" not in res.details  # the shipped calibration has no final model: coarse stands
+    data = ConfidenceModel.load().to_json()
+    refuse = {m: {**v, "coef": [0.0] * len(v["coef"]), "intercept": -20.0} for m, v in data["models"].items()}
+    path = tmp_path / "final.json"
+    path.write_text(json.dumps({**data, "final_models": refuse}))
+    r2 = Pipeline(RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"iterations": [2, 2, 2]},
+                                                "estimator": {"confidence_model": str(path)}})).run(pair)
+    assert r2.details["coarse_confidence"] > 0.9 and r2.confidence < 1e-6
+    assert not r2.success and r2.outcome == "not registered" and "after refinement" in r2.reason
+    # a fit on rows with the refined pose's evidence: the final model, its threshold on the final confidence
+    rng = np.random.default_rng(0)
+    rows = []
+    for k in range(80):
+        good = k % 2 == 0
+        e = {**res.details["evidence"], "near1": float(rng.uniform(0.3, 0.6))}
+        f = {**res.details["evidence_final"], "near1": float(rng.uniform(0.7, 0.95) if good else rng.uniform(0.1, 0.4))}
+        rows.append({"matcher": "fpfh", "bin": ">=30%", "group": "t", "evidence": e, "evidence_final": f,
+                     "correct": good, "correct_final": good, "correct_rmse": good, "correct_rmse_final": good})
+    model = sg.fit(rows, "test")
+    assert "fpfh" in model.final_models and "refined" in sg.report(rows, model)
+    p = sg.predict(model, rows, final=True)
+    good = np.array([r["correct_final"] for r in rows])
+    assert p[good].min() > p[~good].max()  # the final evidence separates them; the coarse one here cannot

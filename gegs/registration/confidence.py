@@ -19,10 +19,15 @@ calibration split (pairs with and without overlap, every overlap bin) and shippe
   costs nothing): two unrelated rooms, or a kitchen laid on another part of itself, touch with the wrong
   colors.
 
+After the fine stage the same evidence is read again at the refined pose (:func:`gather_at`: the coarse
+correspondences that agree with it, the surface and colors under it) and, where the calibration has a
+model for it (``final_models``), that is the result's confidence: a correct but rough coarse pose (5-25 cm
+off at 10-30% overlap) sits loosely on the target, and refined it sits tightly; a wrong one stays loose.
+
 Low overlap alone is never a reason to refuse here: the old threshold gate asked for 30% of the source
 on the target, which a correct pose at 10-30% overlap cannot give by definition (``estimator.gate =
 'thresholds'`` keeps it as the alternative). Not yet used: visibility / free-space consistency (needs
-each scan's viewpoint, which a cloud file does not carry) and the fine stage's own evidence.
+each scan's viewpoint, which a cloud file does not carry).
 """
 
 from __future__ import annotations
@@ -111,6 +116,24 @@ def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray,
                     float(est.runner_up or 0.0), score, color, r)
 
 
+def gather_at(T: np.ndarray, est, matches, src_xyz: np.ndarray, tgt_xyz: np.ndarray, voxel: float, tau: float,
+              src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None, verify=None) -> Evidence:
+    """The :class:`Evidence` of pose ``T`` (the fine stage's) on the coarse stage's ``matches``: its
+    inliers are the correspondences within ``tau`` (the estimator's inlier distance) under ``T``; the
+    surface, colors and (with ``verify``, an :class:`~gegs.registration.verify.OverlapVerifier`) the
+    occupancy overlap are read at ``T``; the runner-up is the coarse stage's (the hypotheses were its)."""
+    from dataclasses import replace
+
+    from gegs.registration.gate import inlier_patches
+
+    P, Q = np.asarray(matches.src_xyz, np.float64), np.asarray(matches.tgt_xyz, np.float64)
+    inl = np.linalg.norm(apply(T, P) - Q, axis=1) < tau if len(P) else np.zeros(0, bool)
+    overlap = float(verify(T)) if verify is not None else est.overlap
+    at = replace(est, T=np.asarray(T, np.float64), inliers=inl, n_inliers=int(inl.sum()),
+                 inlier_ratio=float(inl.mean()) if len(inl) else 0.0, overlap=overlap)
+    return gather(at, matches, inlier_patches(matches.group, inl), src_xyz, tgt_xyz, voxel, src_rgb, tgt_rgb)
+
+
 def _phrase(name: str, e: Evidence, pro: bool) -> str:
     """The evidence behind one feature, in words (``pro``: it speaks for the pose)."""
     if name == "runner_up":
@@ -185,11 +208,13 @@ class ConfidenceModel:
     def __init__(self, data: dict, source: str = "") -> None:
         try:
             self.models = {k: Logistic(**v) for k, v in data["models"].items()}
+            # the same evidence read at the fine stage's pose (gather_at), where the calibration has them
+            self.final_models = {k: Logistic(**v) for k, v in data.get("final_models", {}).items()}
             self.default = data.get("default", next(iter(self.models)))
             self.threshold = float(data["threshold"])
             self.rule_out = float(data["rule_out"])
             self.provenance = data.get("provenance", {})
-            for m in self.models.values():
+            for m in (*self.models.values(), *self.final_models.values()):
                 if not (len(m.features) == len(m.mean) == len(m.scale) == len(m.coef)):
                     raise ValueError("features, mean, scale and coef differ in length")
                 bad = [f for f in m.features if f not in _FEATURES]
@@ -208,12 +233,17 @@ class ConfidenceModel:
         return cls(data, str(p))
 
     def to_json(self) -> dict:
-        return {"models": {k: asdict(v) for k, v in self.models.items()}, "default": self.default,
-                "threshold": self.threshold, "rule_out": self.rule_out, "provenance": self.provenance}
+        out = {"models": {k: asdict(v) for k, v in self.models.items()}, "default": self.default,
+               "threshold": self.threshold, "rule_out": self.rule_out, "provenance": self.provenance}
+        if self.final_models:
+            out["final_models"] = {k: asdict(v) for k, v in self.final_models.items()}
+        return out
 
-    def __call__(self, e: Evidence, matcher: str) -> tuple[float, str, str]:
-        """(confidence, the strongest evidence for, the strongest against), each in words."""
-        m = self.models.get(matcher, self.models[self.default])
+    def __call__(self, e: Evidence, matcher: str, final: bool = False) -> tuple[float, str, str]:
+        """(confidence, the strongest evidence for, the strongest against), each in words. ``final``: the
+        evidence was read at the fine stage's pose (its model; the coarse one when there is none)."""
+        models = self.final_models if final and self.final_models else self.models
+        m = models.get(matcher, models.get(self.default) or next(iter(models.values())))
         x = e.features()
         t = m.terms(x)
         return (m(x), _phrase(m.features[int(np.argmax(t))], e, True),

@@ -85,6 +85,30 @@ class SuccessGate:
             reason = f"{con}; the clouds may not overlap"
         return Verdict(bool(ok), reason, patches, float(p), bool(fine), ev)
 
+    @property
+    def reads_the_fine_pose(self) -> bool:
+        """The calibration has a model for the evidence at the fine stage's pose (:meth:`final`)."""
+        return self.model is not None and bool(self.model.final_models)
+
+    def final(self, T: np.ndarray, est, matches, src, tgt, matcher: str, tau: float, verify=None) -> Verdict:
+        """The verdict on the fine stage's pose ``T``: the same evidence read there
+        (:func:`~gegs.registration.confidence.gather_at`), through the calibration's model for it
+        (:attr:`reads_the_fine_pose`; else ``confidence`` is None and the coarse verdict stands: the
+        evidence is still recorded, for calibrating one). ``tau``: the estimator's inlier distance."""
+        from gegs.registration.confidence import gather_at
+
+        col = src.has_color and tgt.has_color
+        ev = gather_at(T, est, matches, src.xyz, tgt.xyz, self.voxel, tau, src.rgb if col else None,
+                       tgt.rgb if col else None, verify)
+        if not self.reads_the_fine_pose:
+            return Verdict(False, "", ev.patches, None, None, ev)
+        p, pro, con = self.model(ev, matcher, final=True)
+        e = self.cfg
+        ok, kept = p >= e.min_confidence, p >= e.fine_min_confidence
+        reason = (pro if ok else f"{con}, after refinement, but {pro} (registered from confidence "
+                  f"{e.min_confidence:.2f})" if kept else f"{con}, after refinement; the clouds may not overlap")
+        return Verdict(bool(ok), reason, ev.patches, float(p), bool(kept), ev)
+
     def thresholds(self, est, patches: int) -> Verdict:
         """The fixed-threshold rule (``estimator.gate = 'thresholds'``)."""
         e = self.cfg
