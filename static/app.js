@@ -351,8 +351,12 @@ function renderMetrics(r) {
   const m = r.metrics || {}, c = m.coarse || {};
   const f = (v, d = 3) => (v == null || !isFinite(v) ? "-" : Number(v).toFixed(d));
   const rows = [["outcome", `${outcomeText(resultOutcome(r))}: ${r.reason || ""}`]];
-  const ev = (r.details || {}).evidence;
-  if (ev) rows.push(["evidence", evidenceText(ev)]);
+  const ev = (r.details || {}).evidence, evf = (r.details || {}).evidence_final;
+  if (ev) rows.push([evf ? "evidence (coarse pose)" : "evidence", evidenceText(ev)]);
+  if (evf) {  // read again at the fine stage's pose; it is the confidence when the calibration has a model for it
+    const cc = (r.details || {}).coarse_confidence;
+    rows.push(["evidence (refined pose)", evidenceText(evf) + (cc != null ? ` (coarse-pose confidence ${Number(cc).toFixed(2)})` : "")]);
+  }
   if (m.rre_deg != null) {
     rows.push(["RRE", `${f(m.rre_deg)} deg (coarse ${f(c.rre_deg)})`]);
     rows.push(["RTE", `${f(m.rte_m * 100)} cm (coarse ${f(c.rte_m * 100)})`]);

@@ -209,7 +209,8 @@ def test_jobs_with_one_config_share_one_pipeline_and_its_start_up(tmp_path, pair
         ja, jb = mgr.wait(a.id, TIMEOUT), mgr.wait(b.id, TIMEOUT)
         assert first.status == ja.status == jb.status == "done"
         assert first.result["timings"]["startup"] > 0
-        assert ja.result["timings"]["startup"] == 0 and jb.result["timings"]["startup"] == 0
+        # (a job's startup is what it paid: here at most the moment it waited for the cache's lock)
+        assert ja.result["timings"]["startup"] < 0.1 and jb.result["timings"]["startup"] < 0.1
         assert mgr.pipeline(FAST) is mgr.pipeline(dict(FAST))
         for j in (ja, jb):  # each job's stream holds its own run only
             ev = mgr.events(j.id)
