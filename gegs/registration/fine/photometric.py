@@ -43,18 +43,11 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
     if s.photo_jacobian == "render" and s.device == "cpu":
         return _render_jacobian_terms(lv, T, views, tgt_render, s)
     I_s, A_s, D_s = _render(lv.gs_src, T, views, s.device, s.photo_color == "normalized")
-    I_t, A_t, D_t = tgt_render
-    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
-    scale = lv.voxel if s.depth_units == "voxel" else 1.0
-    omega = np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask  # stopped gradient
+    omega = _weights(A_s, D_s, tgt_render, lv, s)
+    a, r, n_pix, loss = _residuals(I_s, omega, tgt_render[0], s)
     C = I_s.shape[-1]
-    a, b = exposure(I_s, I_t, omega, s.color_correction)
-    Ic = I_s * a[:, None, None, :] + b[:, None, None, :]
-    r = (Ic - I_t) / s.sigma_photo  # (V, H, W, C)
-    n_pix = float(omega.sum())
     if n_pix < 10:
         return 0.0, np.zeros((6, 6)), np.zeros(6), 0
-    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
     # direct-alignment Jacobian (module docstring), accumulated per pixel and channel in one pass
     H, g = photometric_normal_equations(I_s, D_s, omega, r, views.Ks, views.viewmats, a, s.sigma_photo)
     return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
@@ -83,17 +76,11 @@ def _render_jacobian_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s
         dI = (jr.d_rgb - I_s[..., None] * jr.d_alpha[..., None, :]) / a_[..., None, None]
     else:
         I_s, dI = jr.rgb, jr.d_rgb
-    I_t, A_t, D_t = tgt_render
-    mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
-    scale = lv.voxel if s.depth_units == "voxel" else 1.0
-    omega = np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask  # stopped gradient
+    omega = _weights(A_s, D_s, tgt_render, lv, s)
+    a, r, n_pix, loss = _residuals(I_s, omega, tgt_render[0], s)
     C = I_s.shape[-1]
-    a, b = exposure(I_s, I_t, omega, s.color_correction)
-    r = (I_s * a[:, None, None, :] + b[:, None, None, :] - I_t) / s.sigma_photo
-    n_pix = float(omega.sum())
     if n_pix < 10:
         return 0.0, np.zeros((6, 6)), np.zeros(6), 0
-    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * C))
     keep = omega > 1e-3
     J = (dI[keep] * (a[np.nonzero(keep)[0]][:, :, None] / s.sigma_photo)).astype(np.float64)  # (P, C, 6)
     w = omega[keep].astype(np.float64)
@@ -104,13 +91,29 @@ def _render_jacobian_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s
     return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
 
 
-def _photo_weights(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> torch.Tensor:
-    """Eq. 10's per-pixel weights on the overlap mask at pose T, as a constant (stopped gradient)."""
-    _, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+def _weights(A_s: np.ndarray, D_s: np.ndarray, tgt_render, lv: Level, s: FineConfig) -> np.ndarray:
+    """Eq. 10's per-pixel weights exp(-gamma_d d_i) on the overlap mask (both alphas > 0.5, both depths
+    set), from the source render's alpha and depth and the target render (V, H, W); held fixed."""
     _, A_t, D_t = tgt_render
     mask = (A_s > 0.5) & (A_t > 0.5) & (D_s > 0) & (D_t > 0)
     scale = lv.voxel if s.depth_units == "voxel" else 1.0
-    return torch.from_numpy((np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask).astype(np.float32))
+    return np.exp(-s.gamma_d * np.abs(D_s - D_t) / scale) * mask
+
+
+def _residuals(I_s: np.ndarray, omega: np.ndarray, I_t: np.ndarray, s: FineConfig):
+    """The exposure-corrected residuals of eq. 10: (gains a (V, C), r (V, H, W, C) in sigma_photo units,
+    the weighted pixel count, the loss)."""
+    a, b = exposure(I_s, I_t, omega, s.color_correction)
+    r = (I_s * a[:, None, None, :] + b[:, None, None, :] - I_t) / s.sigma_photo
+    n_pix = float(omega.sum())
+    loss = float((omega[..., None] * r * r).sum() / (2 * n_pix * I_s.shape[-1])) if n_pix >= 10 else 0.0
+    return a, r, n_pix, loss
+
+
+def _photo_weights(lv: Level, T: np.ndarray, views: Views, tgt_render, s: FineConfig) -> torch.Tensor:
+    """Eq. 10's per-pixel weights on the overlap mask at pose T, as a constant (stopped gradient)."""
+    _, A_s, D_s = _render(lv.gs_src, T, views, s.device)
+    return torch.from_numpy(_weights(A_s, D_s, tgt_render, lv, s).astype(np.float32))
 
 
 def _photo_loss_torch(lv: Level, Tt: torch.Tensor, views: Views, I_t: np.ndarray, omega: torch.Tensor,
