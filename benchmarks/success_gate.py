@@ -296,16 +296,15 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
     if final:
         data["final_models"] = _logistic_per_matcher(rows, True, l2)
     model = ConfidenceModel(data)
-    p = predict(model, rows, final)
-    correct = np.array([r["correct_final" if final else "correct"] for r in rows])
+    p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
+    model.rule_out = float(np.floor(100 * (np.percentile(p0[c0], 1) if c0.any() else 0.1)) / 100)
+    p, correct = users_view(model, rows)
     neg = np.array([r["bin"] == "none" for r in rows])
     wrong = ~correct
     grid = np.round(np.arange(0.05, 1.0, 0.01), 2)
     ok = [t for t in grid if (p[wrong] >= t).mean() <= 0.01 and not (p[neg] >= t).any()]
     model.threshold = float(ok[0]) if ok else 0.99
-    p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
-    model.rule_out = float(np.clip(np.percentile(p0[c0], 1) if c0.any() else 0.1, 0.01, model.threshold))
-    model.rule_out = float(np.floor(model.rule_out * 100) / 100)
+    model.rule_out = float(np.clip(model.rule_out, 0.01, model.threshold))
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).parent).stdout.strip()
@@ -330,6 +329,18 @@ def predict(model: ConfidenceModel, rows: list[dict], final: bool = False) -> np
     return np.array([model(evidence(r, final), r["matcher"], final=final)[0] for r in rows])
 
 
+def users_view(model: ConfidenceModel, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(confidence, correct) as the pipeline gives them: on ``--fine`` rows with a model of the refined
+    pose, a pose whose coarse confidence is below the rule-out is not refined (its confidence and pose
+    stay the coarse ones), every other one is judged after refinement; else the coarse pose alone."""
+    p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
+    if not (has_final(rows) and model.final_models):
+        return p0, c0
+    refined = p0 >= model.rule_out
+    p1, c1 = predict(model, rows, True), np.array([r["correct_final"] for r in rows])
+    return np.where(refined, p1, p0), np.where(refined, c1, c0)
+
+
 # ----------------------------------------------------------------------------------------------- report
 ece = metrics.expected_calibration_error
 
@@ -342,16 +353,19 @@ def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
     """The tables of the confidence a user gets: at the refined pose on ``--fine`` rows with a model that
     reads it (the pose and its correctness after the fine stage), else at the coarse pose."""
     final = has_final(rows) and bool(model.final_models)
-    sfx = "_final" if final else ""
     out = [f"threshold {model.threshold:.2f} (success = confidence >= it), fine stage from {model.rule_out:.2f}; "
-           f"the confidence at the {'refined' if final else 'coarse'} pose"]
-    p_all = predict(model, rows, final)
+           + ("the confidence at the refined pose (the coarse one where the fine stage is ruled out)" if final
+              else "the confidence at the coarse pose")]
+    p_all, y_all = users_view(model, rows)
+    if final:
+        refined = predict(model, rows) >= model.rule_out
+        y2_all = np.array([r["correct_rmse_final" if k else "correct_rmse"] for r, k in zip(rows, refined)])
+    else:
+        y2_all = np.array([r["correct_rmse"] for r in rows])
     for m in dict.fromkeys(r["matcher"] for r in rows):
         sel = np.array([r["matcher"] == m for r in rows])
         rs = [r for r in rows if r["matcher"] == m]
-        p = p_all[sel]
-        y = np.array([r["correct" + sfx] for r in rs])
-        y2 = np.array([r["correct_rmse" + sfx] for r in rs])
+        p, y, y2 = p_all[sel], y_all[sel], y2_all[sel]
         b = np.array([r["bin"] for r in rs])
         passed = p >= model.threshold
         out += [f"\n## {m} ({len(rs)} runs; correct = RRE < 15 deg and RTE < 30 cm)",
@@ -372,12 +386,12 @@ def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
             if k.any():
                 out.append(f"| {lo:.1f}-{hi:.1f} (mean {p[k].mean():.2f}) | {int(k.sum())} | {y[k].mean():.2f} |")
     if png:
-        _plot(rows, p_all, png, "correct" + sfx)
+        _plot(rows, p_all, y_all, png)
         out.append(f"\nreliability diagram: {png}")
     return "\n".join(out)
 
 
-def _plot(rows, p_all, png: str, key: str = "correct") -> None:
+def _plot(rows, p_all, y_all, png: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -387,7 +401,7 @@ def _plot(rows, p_all, png: str, key: str = "correct") -> None:
     ax.plot([0, 1], [0, 1], "k:", lw=1)
     for m in dict.fromkeys(r["matcher"] for r in rows):
         sel = np.array([r["matcher"] == m for r in rows])
-        p, y = p_all[sel], np.array([r[key] for r in rows if r["matcher"] == m])
+        p, y = p_all[sel], y_all[sel]
         k = np.minimum((p * 10).astype(int), 9)
         xs = [p[k == b].mean() for b in range(10) if (k == b).any()]
         ys = [y[k == b].mean() for b in range(10) if (k == b).any()]
