@@ -300,7 +300,7 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
     model.rule_out = float(np.floor(100 * (np.percentile(p0[c0], 1) if c0.any() else 0.1)) / 100)
     p, correct = users_view(model, rows)
     neg = np.array([r["bin"] == "none" for r in rows])
-    wrong = ~correct
+    wrong = ~correct & ~neg  # wrong poses of overlapping pairs (the report's column); no-overlap ones apart
     grid = np.round(np.arange(0.05, 1.0, 0.01), 2)
     ok = [t for t in grid if (p[wrong] >= t).mean() <= 0.01 and not (p[neg] >= t).any()]
     model.threshold = float(ok[0]) if ok else 0.99
@@ -313,7 +313,8 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
     model.provenance = {
         "fitted": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "by": "benchmarks/success_gate.py --fit",
         "rows": source, "commit": commit, "l2": l2, "criterion": "correct = RRE < 15 deg and RTE < 30 cm",
-        "threshold_rule": "lowest threshold at which <= 1% of wrong poses and no no-overlap pair pass (pooled)"
+        "threshold_rule": "lowest threshold at which <= 1% of wrong poses of overlapping pairs and no no-overlap "
+                          "pair pass (pooled over the matchers)"
                           + ("; on the confidence at the refined pose (final_models)" if final else ""),
         "rule_out_rule": "the 1st percentile of correct coarse poses' confidence (the fine stage runs from there)",
         "counts": {m: {"rows": sum(r["matcher"] == m for r in rows), "correct": sum(r["matcher"] == m and r["correct"]

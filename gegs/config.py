@@ -77,13 +77,13 @@ class EstimatorConfig:
     agreement_weight: float = _f(0.3, range=(0.0, 2.0), doc="hypothesis rank = overlap * agreement^w (0: overlap alone)")
     ransac_iterations: int = _f(50_000, range=(100, 1_000_000), doc="RANSAC samples (the paper's RANSAC-50k)")
     # success: a calibrated confidence (gegs/registration/confidence.py; the thresholds below are what
-    # benchmarks/confidence.py chose on its calibration split, recorded in gegs/weights/confidence.json)
+    # benchmarks/success_gate.py chose on its calibration split, recorded in gegs/weights/confidence.json)
     gate: str = _f("confidence", choices=("confidence", "thresholds"),
                    doc="success rule: a calibrated P(pose correct) >= min_confidence, or the fixed thresholds below")
-    min_confidence: float = _f(0.77, range=(0.0, 1.0), doc="success = confidence >= this")
+    min_confidence: float = _f(0.77, range=(0.0, 1.0), doc="success = confidence >= this (after the fine stage when the calibration reads its pose)")
     fine_min_confidence: float = _f(0.19, range=(0.0, 1.0),
                                     doc="the fine stage refines every pose whose confidence is at least this")
-    confidence_model: str = _f("", doc="a calibration file of your own (benchmarks/confidence.py --fit); '' = shipped")
+    confidence_model: str = _f("", doc="a calibration file of your own (benchmarks/success_gate.py --fit); '' = shipped")
     # gate 'thresholds' (the earlier rule; it refuses a correct pose at 10-30% overlap by construction)
     min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
     min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")

@@ -122,7 +122,7 @@ def _demo():
 def test_the_pipeline_s_confidence_is_the_model_on_its_evidence_and_decides_success_and_the_fine_stage():
     pair = _demo()
     cfg = RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher": "fpfh"})
-    res = Pipeline(cfg).run(pair)
+    res = Pipeline(cfg).run(pair)  # fine stage off: the coarse pose's confidence
     model = ConfidenceModel.load()
     p, _, _ = model(Evidence(**res.details["evidence"]), "fpfh")
     assert res.confidence == pytest.approx(p)
@@ -217,8 +217,12 @@ def test_the_refined_pose_is_judged_by_its_own_model_when_the_calibration_has_on
     res = Pipeline(RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"iterations": [2, 2, 2]}})).run(pair)
     ev0, ev1 = Evidence(**res.details["evidence"]), Evidence(**res.details["evidence_final"])
     assert ev1.near1 >= ev0.near1 and ev1.n_inliers > 50  # refined, the source sits at least as tightly
-    assert "coarse_confidence" not in res.details  # the shipped calibration has no final model: coarse stands
-    data = ConfidenceModel.load().to_json()
+    shipped = ConfidenceModel.load()
+    if shipped.final_models:  # it reads the refined pose: the result's confidence is that model's
+        assert res.confidence == pytest.approx(shipped(ev1, "fpfh", final=True)[0]) and "coarse_confidence" in res.details
+    else:  # the coarse pose's confidence stands
+        assert res.confidence == pytest.approx(shipped(ev0, "fpfh")[0]) and "coarse_confidence" not in res.details
+    data = shipped.to_json()
     refuse = {m: {**v, "coef": [0.0] * len(v["coef"]), "intercept": -20.0} for m, v in data["models"].items()}
     path = tmp_path / "final.json"
     path.write_text(json.dumps({**data, "final_models": refuse}))
