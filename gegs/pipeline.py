@@ -161,6 +161,7 @@ class Coarse:
     matcher: str
     T: np.ndarray
     gaussian: GaussianRefinement | None = None
+    verify: OverlapVerifier | None = None  # the estimator's overlap judge (the refined pose is read with it too)
 
 
 class Pipeline:
@@ -278,7 +279,7 @@ class Pipeline:
         run.emit(CoarsePose(run_id=run.id, T=est.T, method=est.method, n_inliers=est.n_inliers,
                             inlier_ratio=est.inlier_ratio))
         run.check()
-        return Coarse(src, tgt, m, est, verdict, used, est.T)
+        return Coarse(src, tgt, m, est, verdict, used, est.T, verify=verify)
 
     def _match(self, matcher, name: str, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run):
         """One matcher's correspondences, the estimator's pose on them and the gate's verdict (``name``:
@@ -386,10 +387,8 @@ class Pipeline:
         stays loose."""
         if c.estimate is None or self.gate.model is None:
             return
-        e = self.config.estimator
-        verify = OverlapVerifier(c.src.xyz, c.tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
-        v = self.gate.final(result.transform, c.estimate, c.matches, c.src, c.tgt, c.matcher, e.inlier_threshold,
-                            verify)
+        v = self.gate.final(result.transform, c.estimate, c.matches, c.src, c.tgt, c.matcher,
+                            self.config.estimator.inlier_threshold, c.verify)
         result.details["evidence_final"] = v.evidence.to_json()
         if v.confidence is not None:
             result.details["coarse_confidence"] = result.confidence

@@ -173,3 +173,23 @@ def test_the_shipped_weights_match_the_same_superpoints_with_the_embedding_table
             m = lm(src, tgt)
             got[n] = set(zip(m.sp_src.tolist(), m.sp_tgt.tolist()))
         assert len(got[0]) > 100 and len(got[0] & got[8192]) >= 0.97 * len(got[0]), (name, len(got[0] & got[8192]))
+
+
+def test_a_fine_tune_keeps_the_checkpoint_s_architecture_and_takes_the_config_s_embedding_table(tmp_path, shared_data):
+    """``gegs train --init CK``: the network is the checkpoint's (its dim, not the config's), the
+    embedding's evaluation (a parameter-free choice) is the config's, and the log counts the checkpoint's
+    parameters."""
+    import torch
+
+    from gegs.train.loop import train
+
+    small = {"dim": 32, "point_dim": 16, "color_dim": 8, "embed_dim": 8, "heads": 2, "blocks": ["self", "cross"]}
+    train(_cfg(tmp_path, shared_data, "base", iterations=1, model={**small, "embedding_table": 0}), progress=False,
+          log=lambda m: None)
+    lines = []
+    train(_cfg(tmp_path, shared_data, "ft", iterations=1, init=str(tmp_path / "base" / "last.pt"),
+               model={"dim": 64, "embedding_table": 1024}), progress=False, log=lines.append)
+    ck = torch.load(tmp_path / "ft" / "last.pt", map_location="cpu", weights_only=True)
+    assert ck["model_config"]["dim"] == 32 and ck["model_config"]["embedding_table"] == 1024
+    n = sum(v.numel() for v in ck["model"].values())
+    assert any(f"{n} trainable parameters" in m for m in lines), lines[:3]

@@ -127,12 +127,12 @@ class GSEmbedding(nn.Module):
     def use_table(self, n: int) -> None:
         """Evaluate PE(x) W from an ``n``-sample table (0: exactly). Not part of the weights (the grids
         are not saved), so a checkpoint trained either way runs either way: the shipped weights, trained
-        exactly, give the same superpoint matches with the table (tests/test_model.py) at less cost."""
+        exactly, give the same superpoint matches with the table (tests/test_train.py) at less cost."""
         self.table = int(n)
+        dev = next(self.parameters()).device
         for k, xm in self.x_max.items():
-            grid = sinusoidal(torch.linspace(0.0, xm, self.table), self.dim) if self.table else None
-            dev = next(self.parameters()).device
-            self.register_buffer(f"grid_{k}", None if grid is None else grid.to(dev), persistent=False)
+            grid = sinusoidal(torch.linspace(0.0, xm, self.table, device=dev), self.dim) if self.table else None
+            self.register_buffer(f"grid_{k}", grid, persistent=False)
 
     def _pe(self, key: str, x: torch.Tensor, max_last: bool = False) -> torch.Tensor:
         proj = getattr(self, f"w_{key}")

@@ -4,7 +4,8 @@ Gauss-Newton step on rendered residuals needs (the fine stage's ``photo_jacobian
 :func:`rasterize_jvp` takes tangents of the Gaussians' means and covariances (for the fine stage: the
 six twist directions of a rigid motion, :func:`twist_tangents`) and returns the image, alpha and depth
 with their tangents. The projection's tangents are the derivative of the EWA projection every backend shares
-(:func:`gegs.render.rasterize._project`), by hand (:func:`_projection_tangents`); the compositing's from
+(:func:`gegs.render.rasterize._project`), by hand (:func:`gegs.render._numba_jvp.project_tangents`;
+torch's forward mode was 10x the compositing's time); the compositing's from
 :func:`gegs.render._numba_jvp.raster_jvp`. Culling, tiling and ordering are the numba backend's, so
 the image equals ``rasterize(..., backend='numba')`` (tested).
 """
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from gegs.geometry.se3 import hat
 from gegs.render import _numba_kernels as nk
 from gegs.render._numba_jvp import project_tangents, raster_jvp
 from gegs.render.rasterize import DEPTH_EPS
@@ -42,61 +44,11 @@ def twist_tangents(means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.
     dm = np.zeros((n, 3, 6), dtype=means.dtype)
     dS = np.zeros((n, 3, 3, 6), dtype=covs.dtype)
     for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1.0
-        W = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]], dtype=means.dtype)
+        W = hat(np.eye(3)[k]).astype(means.dtype)
         dm[:, :, k] = means @ W.T
         dm[:, k, 3 + k] = 1.0
         dS[..., k] = W @ covs - covs @ W
     return dm, dS
-
-
-def _projection_tangents(m, S, dm, dS, vm, ks, width, height, eps2d):
-    """Tangents of the EWA projection (:func:`gegs.render.rasterize._project`, the shared formulas) of
-    M (view, Gaussian) pairs along D directions, by hand in numpy (torch's forward mode was 10x the
-    compositing's time): m (M, 3), S (M, 3, 3), dm (M, 3, D), dS (M, 3, 3, D), vm (M, 4, 4), ks (M, 3, 3)
-    -> d(mean2d x, y, conic a, b, c) (M, 5, D) and d(camera z) (M, D)."""
-    R, t = vm[:, :3, :3], vm[:, :3, 3]
-    p = np.einsum("mij,mj->mi", R, m) + t
-    dp = np.einsum("mij,mjd->mid", R, dm)
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    dx, dy, dz = dp[:, 0], dp[:, 1], dp[:, 2]
-    fx, fy, cx, cy = ks[:, 0, 0], ks[:, 1, 1], ks[:, 0, 2], ks[:, 1, 2]
-    iz = 1.0 / z
-    out = np.zeros((len(m), 5, dm.shape[-1]))
-    out[:, 0] = (fx * iz)[:, None] * (dx - (x * iz)[:, None] * dz)
-    out[:, 1] = (fy * iz)[:, None] * (dy - (y * iz)[:, None] * dz)
-    # the clamp of x/z, y/z to the field of view plus a margin (as rasterize._cov2d)
-    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-    lim_xp, lim_xn = (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x
-    lim_yp, lim_yn = (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
-    ux, uy = np.clip(x / z, -lim_xn, lim_xp), np.clip(y / z, -lim_yn, lim_yp)
-    fr_x = ((x / z) > -lim_xn) & ((x / z) < lim_xp)
-    fr_y = ((y / z) > -lim_yn) & ((y / z) < lim_yp)
-    tx, ty = z * ux, z * uy
-    dtx = np.where(fr_x[:, None], dx, ux[:, None] * dz)
-    dty = np.where(fr_y[:, None], dy, uy[:, None] * dz)
-    J = np.zeros((len(m), 2, 3))
-    J[:, 0, 0], J[:, 0, 2] = fx * iz, -fx * tx * iz * iz
-    J[:, 1, 1], J[:, 1, 2] = fy * iz, -fy * ty * iz * iz
-    dJ = np.zeros((len(m), 2, 3, dm.shape[-1]))
-    dJ[:, 0, 0] = -(fx * iz * iz)[:, None] * dz
-    dJ[:, 0, 2] = -(fx * iz * iz)[:, None] * (dtx - (2 * tx * iz)[:, None] * dz)
-    dJ[:, 1, 1] = -(fy * iz * iz)[:, None] * dz
-    dJ[:, 1, 2] = -(fy * iz * iz)[:, None] * (dty - (2 * ty * iz)[:, None] * dz)
-    sc = R @ S @ R.transpose(0, 2, 1)
-    dsc = np.einsum("mij,mjkd,mlk->mild", R, dS, R)
-    JS = J @ sc
-    S2 = JS @ J.transpose(0, 2, 1)
-    S2[:, 0, 0] += eps2d
-    S2[:, 1, 1] += eps2d
-    dS2 = (np.einsum("mijd,mjk,mlk->mild", dJ, sc, J) + np.einsum("mij,mjkd,mlk->mild", J, dsc, J)
-           + np.einsum("mij,mjk,mlkd->mild", J, sc, dJ))
-    dS2 = 0.5 * (dS2 + dS2.transpose(0, 2, 1, 3))  # b is symmetrized
-    Q = np.linalg.inv(S2)  # the conic
-    dQ = -np.einsum("mij,mjkd,mkl->mild", Q, dS2, Q)
-    out[:, 2], out[:, 3], out[:, 4] = dQ[:, 0, 0], dQ[:, 0, 1], dQ[:, 1, 1]
-    return out, dz
 
 
 def rasterize_jvp(means, covs, colors, opac, viewmats, Ks, width: int, height: int, d_means, d_covs, *,

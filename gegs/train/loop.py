@@ -366,15 +366,13 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, log=
     n_trainable = sum(p.numel() for p in net.parameters())
     if cfg.init and state is None:
         ck = checkpoint.load(cfg.init)
-        init_cfg = checkpoint.model_config_from(ck["model_config"])
+        # the architecture comes from the checkpoint; the embedding's evaluation (table or exact sinusoids:
+        # no weights) is the config's, and the input ablation 'w/o color' may be switched on
+        init_cfg = dataclasses.replace(checkpoint.model_config_from(ck["model_config"]),
+                                       embedding_table=cfg.model.embedding_table)
         net = build_model(dataclasses.replace(init_cfg, lora_rank=0))
         net.load_state_dict(ck["model"])
-        # the architecture comes from the checkpoint; the input ablation 'w/o color' may be switched on,
-        # and the embedding's evaluation (table or exact sinusoids: no weights) is the config's
-        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank, use_color=cfg.model.use_color,
-                                        embedding_table=cfg.model.embedding_table)
-        if net.embedding is not None:
-            net.embedding.use_table(cfg.model.embedding_table)
+        cfg.model = dataclasses.replace(init_cfg, lora_rank=cfg.lora_rank, use_color=cfg.model.use_color)
         n_trainable = sum(p.numel() for p in net.parameters())  # the checkpoint's network, not cfg.model's
         reg.model = cfg.model
     if cfg.lora_rank > 0:
