@@ -241,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bench", action="append", default=[], metavar="DIR",
                    help="list a `gegs bench --report DIR` run at /bench; its failures open as jobs (repeatable)")
     args = p.parse_args(argv)
+    from gegs._malloc import tune_allocator
+
+    tune_allocator()  # the server's jobs reuse freed tensor memory (gegs/_malloc.py)
     import faulthandler
     import secrets
     import signal

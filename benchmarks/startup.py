@@ -9,11 +9,13 @@ piece at a time, timing each (in this order, so each line is what that piece add
   first, where there is none: a fresh clone before set-up);
 - ``weights``: the learned matcher's checkpoint into its network;
 - ``pipeline (rest)``: what building the default :class:`gegs.pipeline.Pipeline` still adds;
-- the first and second registration of the pair in that process (``timings.total``) and the first
-  run's ``timings.startup`` (the one-time set-up the pipeline reports, 0 here: it was paid above).
+- the first registration of the pair in that process and the median of three more (``timings.total``:
+  the warm pipeline's, issue #22's yardstick) and the first run's ``timings.startup`` (0 here: it was
+  paid above). The process tunes the allocator as the ``gegs`` command does (``gegs/_malloc.py``).
 
 Then the same as ``gegs register PAIR`` sees it: the wall time of a new process, against its own
-``timings.total``.
+``timings.total`` and against the warm pipeline's. (``gegs register`` with one pair builds its pipeline with
+``warm=False``: it imports no Numba and loads no kernels unless a run renders.)
 
 Variants: ``fresh``: a new git worktree of HEAD (no ``__pycache__``, so no Numba cache: what a fresh
 clone has before ``scripts/setup.sh`` compiles the kernels); ``set-up``: the same worktree after
@@ -42,7 +44,7 @@ t0 = time.perf_counter(); out = {}
 def mark(k):
     global t0
     t = time.perf_counter(); out[k] = t - t0; t0 = t
-import gegs.cli; mark("python + gegs")
+import gegs.cli; from gegs._malloc import tune_allocator; tune_allocator(); mark("python + gegs")  # as the CLI
 import torch; mark("torch")
 import open3d, open3d.pipelines.registration; mark("open3d")
 import numba; mark("numba")
@@ -54,8 +56,8 @@ from gegs.data.pairs import load_pair
 from gegs.pipeline import Pipeline
 pipe = Pipeline(cfg); mark("pipeline (rest)")
 pair = load_pair(sys.argv[1])
-r1 = pipe.run(pair).timings; r2 = pipe.run(pair).timings
-out["first run total"], out["first run startup"], out["second run total"] = r1["total"], r1.get("startup", 0.0), r2["total"]
+r1 = pipe.run(pair).timings; r2 = sorted(pipe.run(pair).timings["total"] for _ in range(3))[1]
+out["first run total"], out["first run startup"], out["second run total"] = r1["total"], r1.get("startup", 0.0), r2
 print(json.dumps(out))
 """
 
@@ -120,13 +122,15 @@ def main() -> int:
         print(f"| {k} | " + " | ".join(f"{rows[v].get(k, float('nan')):.2f}" for v in variants) + " |")
     print(f"\n`gegs register PAIR`, new process, median of {args.repeats} (the fresh variant's first process "
           "compiled above, so these load the cache it left):\n")
-    print("| variant | wall s | timings.total s | timings.startup s | wall - total s |")
-    print("|---|---|---|---|---|")
+    print("| variant | wall s | timings.total s | timings.startup s | wall - total s | warm pipeline's total s "
+          "| wall - warm total s |")
+    print("|---|---|---|---|---|---|---|")
     for v in variants:
         w = statistics.median(x[0] for x in walls[v])
         tot = statistics.median(x[1]["total"] for x in walls[v])
         st = statistics.median(x[1].get("startup", 0.0) for x in walls[v])
-        print(f"| {v} | {w:.2f} | {tot:.2f} | {st:.2f} | {w - tot:.2f} |")
+        warm = rows[v]["second run total"]  # issue #22's yardstick: the same pair in a pipeline already run
+        print(f"| {v} | {w:.2f} | {tot:.2f} | {st:.2f} | {w - tot:.2f} | {warm:.2f} | {w - warm:.2f} |")
     return 0
 
 

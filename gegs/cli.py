@@ -140,6 +140,8 @@ def _progress_observer(enabled: bool):
 
 
 def cmd_register(args: argparse.Namespace) -> int:
+    global _FAST_EXIT
+    _FAST_EXIT = True  # entry(): nothing is left to do after it returns
     from gegs.config import resolve
     from gegs.io import read_transform
     from gegs.pipeline import Pipeline
@@ -167,7 +169,9 @@ def cmd_register(args: argparse.Namespace) -> int:
     elif args.json_dir:
         raise GegsError("--json-dir is for several pairs; use --json OUT for one")
 
-    pipe = Pipeline(cfg)  # validates the config and the matcher before any file is read (start-up paid once)
+    # validates the config and the matcher before any file is read (start-up paid once); one pair: only
+    # what every run needs is loaded up front (the renderer's kernels when a run renders: Pipeline)
+    pipe = Pipeline(cfg, warm=batch)
     obs = _progress_observer(not args.quiet and sys.stderr.isatty())
     if obs is not None:
         pipe.emit.add(obs)
@@ -400,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from gegs._malloc import tune_allocator
+
+    tune_allocator()  # freed tensors' memory reused, not page-faulted again (gegs/_malloc.py)
     try:
         return int(args.func(args) or 0)
     except GegsError as e:
@@ -416,5 +423,25 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+_FAST_EXIT = False  # set by a command whose process has nothing left to do at exit (cmd_register)
+
+
+def entry() -> None:
+    """The ``gegs`` console script: :func:`main`, then the exit. After ``register`` the process leaves
+    without the interpreter's teardown (``os._exit`` once stdout and stderr are flushed): unloading
+    torch, Open3D and their thread pools took ~0.45 s of a one-shot ``gegs register`` on these 2 cores
+    (issue #22, ``benchmarks/startup.py``), and by then every file it writes is written and closed
+    (the JSON, the rerun recording: ``_register_one``). Other commands exit normally."""
+    code = main()
+    if _FAST_EXIT:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe: nothing more can be said there
+                pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # python -m gegs.cli
-    sys.exit(main())
+    entry()

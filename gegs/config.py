@@ -188,7 +188,12 @@ class FineConfig:
                          "it tightens the fit (registration/polish.py: why, and the measurements); colorless "
                          "clouds skip it")
     polish_voxel: float = _f(0.01, range=(0.002, 0.2), doc="polish grid and correspondence radius (m)")
-    polish_iterations: int = _f(30, range=(1, 200), doc="polish colored-ICP iterations")
+    polish_iterations: int = _f(15, range=(1, 200),
+                                doc="polish colored-ICP iterations (15 since issue #22: where the polish is kept "
+                                    "colored ICP has converged by then; where it drifts, the judge refuses it at "
+                                    "15 as at 30. Chosen on 28 pairs, 7-Scenes frames 0-399 + synthetic: the "
+                                    "same 9 kept and 19 refused, identical poses on 25, median polish 0.45 -> "
+                                    "0.35 s; 10 flipped 2 verdicts)")
     polish_geo_tolerance: float = _f(0.05, range=(0.0, 1.0),
                                      doc="keep the polish when its point-to-plane residual is at most this fraction "
                                          "above the start's ...")

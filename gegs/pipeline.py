@@ -171,7 +171,13 @@ class Pipeline:
     observers=[...])``) on top of the pipeline's own, so a server keeps one pipeline per config instead
     of building one per job."""
 
-    def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = ()) -> None:
+    def __init__(self, config: RegistrationConfig | None = None, observers: list[Observer] | tuple = (), *,
+                 warm: bool = True) -> None:
+        """``warm``: load everything a run may use before the first run, the renderer's Numba kernels
+        included, so that no stage timing ever holds a one-time load (servers, benchmarks). ``False``:
+        only what every run uses (a one-shot ``gegs register``): the kernels load inside the fine time
+        of the first run that renders (``photometric='auto'`` renders on degenerate geometry only;
+        ~0.4 s from the on-disk cache), and a pair that never renders never imports Numba."""
         self.config = cfg = check_config(config or RegistrationConfig())
         self.emit = Dispatcher(observers)  # the pipeline's own observers (every run); add() more
         from gegs.warmup import warm_up
@@ -190,7 +196,8 @@ class Pipeline:
 
             self.fine = FineRefiner(dataclasses.replace(cfg.fine, device=cfg.device))
         self.polish = Polish(cfg.fine)
-        self._startup = time.perf_counter() - t0 + warm_up(cfg.fine.enabled, cfg.device)
+        renders = warm or cfg.fine.photometric == "on" or cfg.fine.record_renders  # sure to render: load now
+        self._startup = time.perf_counter() - t0 + warm_up(cfg.fine.enabled, cfg.device, render=renders)
         self._startup_lock = threading.Lock()
 
     def run(self, pair: Pair, *, init: np.ndarray | None = None, run_id: str | None = None,

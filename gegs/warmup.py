@@ -11,9 +11,15 @@ from __future__ import annotations
 import time
 
 
-def warm_up(fine: bool, device: str = "cpu") -> float:
-    """Import Open3D's geometry/registration modules and, when the fine stage runs, the renderer, and
-    run it once on a tiny scene so Numba loads (or compiles, first time ever) its kernels. Seconds."""
+def warm_up(fine: bool, device: str = "cpu", render: bool = True) -> float:
+    """Import Open3D's geometry/registration modules and, when the fine stage runs, torch and the fine
+    stage; with ``render``, also run the renderer once on a tiny scene so Numba loads (or compiles,
+    first time ever) its kernels. Seconds.
+
+    ``render=False`` is for a process that registers once (``gegs register PAIR``): most fine stages
+    never render (``photometric='auto'`` renders on degenerate geometry only), and Numba's import plus
+    the cached kernels' load is ~0.6 s of its start-up (issue #22, ``benchmarks/startup.py``); a run
+    that does render then loads them on its first render."""
     t0 = time.perf_counter()
     import open3d as o3d  # noqa: F401  (gegs/_open3d.py keeps its plotly stack out)
     import open3d.pipelines.registration  # noqa: F401
@@ -22,6 +28,9 @@ def warm_up(fine: bool, device: str = "cpu") -> float:
         import torch
 
         import gegs.registration.fine  # noqa: F401
+
+        if not render:
+            return time.perf_counter() - t0
         from gegs.render.rasterize import rasterize
 
         dev = torch.device(device)

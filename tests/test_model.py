@@ -221,3 +221,20 @@ def test_descriptor_point_matching_is_mutual_nearest_neighbours_inside_each_patc
     assert {(i, int(inv[i])) for i in range(7)} <= pairs  # every point with its counterpart in the patch
     assert all(int(inv[i]) == j for i, j in pairs)  # and nothing else (point 7, 8 have none: no match)
     assert (sim > 0.99).all() and set(grp.tolist()) == {0, 1}
+
+
+def test_the_inference_embedding_sums_in_place_to_the_training_path_s_values():
+    """Issue #22: at inference the tabulated embeddings are accumulated in place (no K x K x e
+    temporaries); the values are the training path's (interpolate PE, then project)."""
+    from gegs.model.embedding import GSEmbedding
+
+    torch.manual_seed(0)
+    emb = GSEmbedding(16, table=1024)
+    mu = torch.rand(60, 3) * 2
+    cov = torch.eye(3).expand(60, 3, 3) * 0.01 + torch.rand(60, 1, 1) * 1e-3
+    hue = torch.rand(60)
+    with torch.no_grad():
+        fast = emb(mu, cov, hue, 0.1)
+    slow = emb(mu, cov, hue, 0.1)
+    assert slow.requires_grad and not fast.requires_grad
+    assert torch.allclose(fast, slow.detach(), atol=1e-5), (fast - slow).abs().max()

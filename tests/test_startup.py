@@ -58,3 +58,64 @@ def test_register_several_pairs_in_one_call(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gegs.cli", "register", paths[0], paths[1], str(tmp_path / "x.ply"),
                         "--json-dir", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "pair .npz" in r.stderr and "Traceback" not in r.stderr
+
+
+LAZY = r"""
+import json, sys
+from gegs.data.synthetic import make_pair
+from gegs.pipeline import Pipeline
+pair = make_pair(overlap=0.6, seed=5, width=120, height=90, voxel=0.03)
+pipe = Pipeline(warm=False)  # what a one-shot `gegs register PAIR` builds
+r = pipe.run(pair)
+out = {"photometric": r.details["fine"]["photometric"], "numba": "numba" in sys.modules}
+from gegs.config import RegistrationConfig
+sure = Pipeline(RegistrationConfig.from_dict({"fine": {"photometric": "on"}}), warm=False)  # sure to render: its kernels load up front
+out["numba_after_photometric_on"] = "numba" in sys.modules
+r2 = sure.run(pair)
+out["photo_ran"] = any(it.n_pix > 0 for it in r2.iterations)
+print(json.dumps(out))
+"""
+
+
+def test_a_one_shot_pipeline_loads_the_renderer_only_when_a_run_can_render():
+    """Issue #22: ``Pipeline(warm=False)`` (the CLI's single pair) does not import Numba for a fine stage
+    that never renders; a config that always renders loads it when built, and renders."""
+    r = subprocess.run([sys.executable, "-c", LAZY], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    assert d["photometric"] is False  # 'auto' on a room: geometry is not degenerate, nothing renders
+    assert d["numba"] is False, "the fine stage imported Numba although nothing rendered"
+    assert d["numba_after_photometric_on"] is True and d["photo_ran"] is True
+
+
+def test_register_exits_fast_with_everything_written_and_its_status(tmp_path):
+    """The console entry leaves with ``os._exit`` after ``register``: stdout (piped, so block-buffered)
+    must still carry the whole 4x4, the JSON must be on disk and the exit status must be the verdict's."""
+    from gegs.data.pairs import save_pair
+    from gegs.data.synthetic import make_pair
+
+    p = tmp_path / "p.npz"
+    save_pair(p, make_pair(overlap=0.6, seed=5, width=120, height=90, voxel=0.03))
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "gegs.cli", "register", str(p), "--json", str(out), "--no-fine"],
+                       capture_output=True, text=True, timeout=300)
+    rows = [line.split() for line in r.stdout.strip().splitlines()]
+    assert len(rows) == 4 and all(len(row) == 4 for row in rows), r.stdout
+    res = json.loads(out.read_text())
+    assert r.returncode == (0 if res["success"] else 4 if res.get("outcome") == "uncertain" else 3)
+    assert "gegs: " in r.stderr and "Traceback" not in r.stderr
+    # an error still exits 2 with its one line (the fast exit flushes stderr too)
+    r = subprocess.run([sys.executable, "-m", "gegs.cli", "register", str(tmp_path / "missing.npz")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.startswith("gegs: error:"), r.stderr
+
+
+def test_the_allocator_tuning_is_set_once_and_can_be_turned_off():
+    code = "from gegs._malloc import tune_allocator; print(tune_allocator(), tune_allocator())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.split() == ["True", "True"], (r.stdout, r.stderr)
+    import os
+
+    env = {**os.environ, "GEGS_MALLOC": "default"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0 and r.stdout.split() == ["False", "False"], (r.stdout, r.stderr)

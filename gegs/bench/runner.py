@@ -171,6 +171,10 @@ class _ProcessPool:
 def _worker_init(workers: int) -> None:
     import torch
 
+    from gegs._malloc import tune_allocator
+
+    tune_allocator()  # as the gegs command's own process (gegs/_malloc.py)
+
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 

@@ -88,14 +88,15 @@ def tabulated(proj: nn.Module, grid: torch.Tensor, x_max: float, x: torch.Tensor
 
     def look(k=None):
         ik, fk = (i, f) if k is None else (i[..., k], f[..., k, :])
-        v = torch.addcmul(F.embedding(ik, t), fk, F.embedding(ik, dt))
-        return post(v) if post is not None else v
+        if post is not None:
+            return post(torch.addcmul(F.embedding(ik, t), fk, F.embedding(ik, dt)))
+        return F.embedding(ik, t).addcmul_(fk, F.embedding(ik, dt))  # inference: one K x K x e buffer less
 
     if not max_last:
         return look()
     out = look(0)
     for k in range(1, i.shape[-1]):
-        out = torch.maximum(out, look(k))
+        out = torch.maximum(out, look(k), out=out) if post is None else torch.maximum(out, look(k))
     return out
 
 
@@ -153,11 +154,13 @@ class GSEmbedding(nn.Module):
                 x_gs = (dS * (dmu / voxel) if self.gs_embedding == "product" else dS + dmu / voxel) / self.sigma_gs
             k = min(self.angle_k, K - 1)
             x_a = pair_angles(mu, dmu, k) / self.sigma_a if k > 0 else None
+        # summed in place at inference (no K x K x e temporaries: they were a first run's page faults)
+        add = (lambda a, b: a.add_(b)) if not torch.is_grad_enabled() else (lambda a, b: a + b)  # noqa: E731
         e = self._pe("d", d)
         if x_hd is not None:
-            e = e + self._pe("hd", x_hd)
+            e = add(e, self._pe("hd", x_hd))
         if x_gs is not None:
-            e = e + self._pe("gs", x_gs)
+            e = add(e, self._pe("gs", x_gs))
         if x_a is not None:
-            e = e + self._pe("a", x_a, max_last=True)
+            e = add(e, self._pe("a", x_a, max_last=True))
         return self.norm(e)

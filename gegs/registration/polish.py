@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gegs.config import FineConfig
 from gegs.geometry.neighbors import estimate_normals, voxel_downsample
 from gegs.geometry.se3 import apply
 from gegs.registration.verify import SurfaceResidual
@@ -39,15 +40,17 @@ class PolishResult:
 
 
 def colored_icp_polish(src_xyz: np.ndarray, src_rgb: np.ndarray, tgt_xyz: np.ndarray, tgt_rgb: np.ndarray,
-                       T0: np.ndarray, voxel: float = 0.01, iterations: int = 30, geo_tolerance: float = 0.05,
-                       color_tolerance: float = 0.001, n_samples: int = 20_000,
+                       T0: np.ndarray, voxel: float = FineConfig.polish_voxel,
+                       iterations: int = FineConfig.polish_iterations,
+                       geo_tolerance: float = FineConfig.polish_geo_tolerance,
+                       color_tolerance: float = FineConfig.polish_color_tolerance, n_samples: int = 20_000,
                        margin_voxels: float = 4.0) -> PolishResult:
     """One scale of Open3D colored ICP from ``T0`` (correspondences within ``voxel``), then the judge.
 
     Both clouds are first cropped to their overlap at ``T0`` (points within ``margin_voxels * voxel`` of
     the other cloud): a point farther than that has no correspondence within ``voxel`` for any pose the
     polish reaches, and colored ICP's set-up (the target's normals and color gradients, a neighbour
-    search over every target point) costs as much as its 30 iterations (measured on the 15 pairs of
+    search over every target point) costs as much as 30 of its iterations (measured on the 15 pairs of
     ``benchmarks/fine_vs_colored_icp.py``: ~0.36 s of set-up against ~0.02 s an iteration at 60k points).
     With 4 voxels the polish's result and verdict are those of the uncropped clouds on all 15 pairs and its
     median time 0.83 -> 0.46 s; 3 voxels changed one pair's result (Open3D's color gradients near the cut)."""
@@ -101,7 +104,7 @@ class Polish:
     T)`` -> :class:`PolishResult`, or None when it does not apply (polish off, or a cloud without
     color: colored ICP needs both)."""
 
-    def __init__(self, cfg) -> None:  # cfg: gegs.config.FineConfig
+    def __init__(self, cfg: FineConfig) -> None:
         self.cfg = cfg
 
     def __call__(self, pair, T: np.ndarray) -> PolishResult | None:

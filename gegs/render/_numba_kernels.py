@@ -48,12 +48,7 @@ if not ({"NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY"} & set(os.env
     # OpenMP is as fast here. Only the order of the attempts changes.
     numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
-ALPHA_MAX = 0.99
-ALPHA_MIN = 1.0 / 255.0
-T_MIN = 1e-4
-S_MAX = 4.5  # 0.5 * 3^2: the 3-sigma ellipse
-BBOX_PAD = 1e-2  # pixels: the footprint box is conservative, the per-pixel tests decide
-FOV_MARGIN = 0.3  # x/z, y/z clamped to the image plus 30% of the half field of view (gsplat)
+from gegs.render._rules import ALPHA_MAX, ALPHA_MIN, BBOX_PAD, FOV_MARGIN, S_MAX, T_MIN  # noqa: F401 (the kernels' rules)
 
 
 def constants(dtype) -> np.ndarray:

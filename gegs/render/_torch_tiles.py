@@ -15,7 +15,7 @@ import math
 import torch
 from torch import Tensor
 
-from gegs.render._numba_kernels import ALPHA_MAX, ALPHA_MIN, S_MAX, T_MIN
+from gegs.render._rules import ALPHA_MAX, ALPHA_MIN, S_MAX, T_MIN
 
 # Elements (tiles x Gaussians x pixels) per chunk of the tiled backend (each saved intermediate is one
 # tensor of this size).

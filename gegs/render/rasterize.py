@@ -33,12 +33,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
 
-from gegs.render import _numba_kernels as nk
+from gegs.render import _rules
 from gegs.render._torch_tiles import composite_dense, composite_tiles
 
 BACKENDS = ("auto", "numba", "torch", "gsplat", "dense")
@@ -230,15 +229,15 @@ def _plan(means, covs, opacities, viewmats, Ks, width, height, near, far, eps2d,
     (a, b, c), _ = _cov2d(R, covs[None], x, y, zs, fx, fy, cx, cy, width, height, eps2d)
     det = a * c - b * b
     op = opacities[None].expand_as(z)
-    ok &= (a > 0) & (c > 0) & (det > 0) & torch.isfinite(det) & (op >= nk.ALPHA_MIN)
+    ok &= (a > 0) & (c > 0) & (det > 0) & torch.isfinite(det) & (op >= _rules.ALPHA_MIN)
     mx = fx * x / zs + cx
     my = fy * y / zs + cy
     # Footprint: 0.5 d^T conic d <= s_max, s_max = min(4.5, log(255 * opacity)); its box half-widths are
     # sqrt(2 s_max * cov2d_xx) and sqrt(2 s_max * cov2d_yy).
-    s_max = torch.clamp(torch.log(op.clamp_min(nk.ALPHA_MIN) / nk.ALPHA_MIN), 0.0, nk.S_MAX)
+    s_max = torch.clamp(torch.log(op.clamp_min(_rules.ALPHA_MIN) / _rules.ALPHA_MIN), 0.0, _rules.S_MAX)
     ext = torch.sqrt(2.0 * s_max)
-    rx = ext * torch.sqrt(a.clamp_min(0)) * (1 + 1e-6) + nk.BBOX_PAD
-    ry = ext * torch.sqrt(c.clamp_min(0)) * (1 + 1e-6) + nk.BBOX_PAD
+    rx = ext * torch.sqrt(a.clamp_min(0)) * (1 + 1e-6) + _rules.BBOX_PAD
+    ry = ext * torch.sqrt(c.clamp_min(0)) * (1 + 1e-6) + _rules.BBOX_PAD
     big = float(max(width, height) + 2)
     x0 = torch.ceil((mx - rx - 0.5).clamp(-1.0, big)).clamp_min(0)
     x1 = torch.floor((mx + rx - 0.5).clamp(-1.0, big)).clamp_max(width - 1)
@@ -280,6 +279,14 @@ def _np(t: Tensor, dtype) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
 
 
+def _kernels():
+    """The Numba kernels, imported on the first render (not with this module: a fine stage that never
+    renders, e.g. ``photometric='auto'`` on non-degenerate geometry, then never imports Numba)."""
+    from gegs.render import _numba_kernels
+
+    return _numba_kernels
+
+
 class _NumbaRaster(torch.autograd.Function):
     """The whole numba pipeline: (means, covariances, colors, opacities, viewmats, Ks, bg) ->
     composited features (V, H, W, C + 1; the last channel is sum_i w_i z_i) and alpha (V, H, W).
@@ -287,6 +294,7 @@ class _NumbaRaster(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, covs, colors, opac, viewmats, Ks, bg, cfg):  # noqa: D102
+        nk = _kernels()
         device, tdtype = means.device, means.dtype
         dt = np.float64 if tdtype == torch.float64 else np.float32
         W, H, tile = cfg["width"], cfg["height"], cfg["tile"]
@@ -303,7 +311,7 @@ class _NumbaRaster(torch.autograd.Function):
         tile_offsets, tile_items, gauss_offsets, pair_pos, vis_offsets = nk.bin_tiles(
             view, bbox, n_views, tile, tiles_x, tiles_y
         )
-        order, bin_offsets = nk.schedule(tile_offsets, numba.get_num_threads())
+        order, bin_offsets = nk.schedule(tile_offsets, nk.numba.get_num_threads())
         n_k = feats.shape[1]
         bg_np = np.zeros((0, n_k), dtype=dt)
         if bg is not None:
@@ -330,6 +338,7 @@ class _NumbaRaster(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_out, g_alpha):  # noqa: D102
+        nk = _kernels()
         a = ctx.np
         n_views, H, W, tile, tiles_x, tiles_y, n_ch = ctx.dims
         dt = a["feats"].dtype

@@ -47,7 +47,6 @@ Every name below was importable from the single-module ``gegs.registration.fine`
 # the names with a leading underscore are package-private helpers, still reachable as ``fine._name`` as
 # before the split: tests and benchmarks call some (``_render``, ``_near_target``, ``_photo_weights``),
 # config docs cite others (``fine._photo_color``)
-from gegs.registration.fine._photo_kernel import photometric_normal_equations
 from gegs.registration.fine.color_correction import exposure
 from gegs.registration.fine.conditioning import degeneracy
 from gegs.registration.fine.geometric import geometric_terms
@@ -66,6 +65,17 @@ from gegs.registration.fine.solvers import adam_level, lm_level
 from gegs.registration.fine.solvers import adam_steps as _adam_level  # noqa: F401
 from gegs.registration.fine.view_renderer import ViewRenderer
 from gegs.registration.fine_records import FineIteration, FineResult
+
+
+def __getattr__(name: str):
+    # the Numba kernel is imported when first asked for, not with the package (issue #22: a fine stage
+    # that never renders never imports Numba)
+    if name == "photometric_normal_equations":
+        from gegs.registration.fine._photo_kernel import photometric_normal_equations
+
+        return photometric_normal_equations
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "FineIteration", "FineRefiner", "FineResult", "Level", "ViewRenderer", "adam_level", "build_levels", "degeneracy", "exposure",

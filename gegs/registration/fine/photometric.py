@@ -28,7 +28,6 @@ import torch
 
 from gegs.config import FineConfig
 from gegs.geometry.se3 import apply
-from gegs.registration.fine._photo_kernel import photometric_normal_equations
 from gegs.registration.fine.color_correction import exposure
 from gegs.registration.fine.levels import Level
 from gegs.registration.fine.render import _photo_color, _render
@@ -49,6 +48,8 @@ def photometric_terms(lv: Level, T: np.ndarray, views: Views, tgt_render, s: Fin
     if n_pix < 10:
         return 0.0, np.zeros((6, 6)), np.zeros(6), 0
     # direct-alignment Jacobian (module docstring), accumulated per pixel and channel in one pass
+    from gegs.registration.fine._photo_kernel import photometric_normal_equations  # numba: when it renders
+
     H, g = photometric_normal_equations(I_s, D_s, omega, r, views.Ks, views.viewmats, a, s.sigma_photo)
     return loss, H / (n_pix * C), g / (n_pix * C), int(n_pix)
 
