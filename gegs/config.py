@@ -275,10 +275,13 @@ class ModelConfig:
     superpoint_top_k: int = _f(3, range=(1, 32), doc="candidate target superpoints per source superpoint")
     max_superpoint_matches: int = _f(256, range=(8, 4096), doc="superpoint correspondences kept, best first")
     point_threshold: float = _f(0.05, range=(0.0, 1.0), doc="minimum Sinkhorn assignment probability of a point match")
-    point_matching: str = _f("descriptor", choices=("descriptor", "sinkhorn"),
+    point_matching: str = _f("descriptor", choices=("descriptor", "sinkhorn", "both"),
                              doc="inference: points inside the network's matched patches as mutual nearest "
                                  "neighbours of the training-free FPFH + color descriptor (default: chosen on the "
-                                 "selection split, README) or by the network's Sinkhorn (the paper, GeoTransformer)")
+                                 "selection split, README), by the network's Sinkhorn (the paper, GeoTransformer) "
+                                 "or the union of both ('both': on the selection split the same RR with a lower "
+                                 "IR, so not the default; on the 54 kitchen pairs at 10-30% RR 63.0% against "
+                                 "53.7% / 59.3%: the two fail on different pairs, README)")
     global_matches: bool = _f(False, doc="inference: also keep global mutual-NN descriptor matches (group -1), "
                                          "as the training-free matcher's fpfh.global_matches")
     attention_top_k: int = _f(8, range=(1, 64), doc="attention weights per query kept for the debugger")

@@ -238,3 +238,20 @@ def test_the_inference_embedding_sums_in_place_to_the_training_path_s_values():
     slow = emb(mu, cov, hue, 0.1)
     assert slow.requires_grad and not fast.requires_grad
     assert torch.allclose(fast, slow.detach(), atol=1e-5), (fast - slow).abs().max()
+
+
+def test_both_point_matchings_give_the_union_of_the_two_sets_once(sides):
+    """``model.point_matching='both'``: every match of the Sinkhorn and of the descriptor set, each once."""
+    _, _, s, t = sides
+    net = _net()
+    out = net(s, t)
+    sets = {m: net.match(out, s, t, top_k=2, max_matches=50, threshold=0.0, points=m)
+            for m in ("sinkhorn", "descriptor", "both")}
+
+    def keys(mo):
+        return [(int(g), int(a), int(b)) for g, a, b in zip(mo.group, mo.src_idx, mo.tgt_idx)]
+
+    both = keys(sets["both"])
+    assert len(both) == len(set(both))
+    assert set(both) == set(keys(sets["sinkhorn"])) | set(keys(sets["descriptor"]))
+    assert len(set(keys(sets["sinkhorn"])) & set(keys(sets["descriptor"]))) < len(both)

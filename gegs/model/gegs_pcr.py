@@ -150,17 +150,37 @@ class GeGSPCR(nn.Module):
               max_matches: int = 256, threshold: float = 0.05, points: str = "sinkhorn") -> MatchOutput:
         """Superpoint matches, then point matches inside them: by the Sinkhorn assignment (``points=
         'sinkhorn'``, probability > ``threshold``) or as mutual nearest neighbours of the training-free
-        descriptor (``'descriptor'``: the network chooses the patch pairs, FPFH + color the points)."""
+        descriptor (``'descriptor'``: the network chooses the patch pairs, FPFH + color the points), or
+        the union of both (``'both'``)."""
         vs, vt = src.mask.any(1), tgt.mask.any(1)
         S = superpoint_scores(out.sp_src, out.sp_tgt, vs.float(), vt.float())
         i, j, sc = top_superpoint_matches(S, top_k, max_matches)
-        if points == "descriptor":
+        if points in ("descriptor", "both"):
             g, a, b, prob = descriptor_point_matches(src.desc, tgt.desc, src.patches[i], tgt.patches[j])
-        else:
+        if points in ("sinkhorn", "both"):
             la = self.match_patches(out, src.patches[i], tgt.patches[j])
-            g, a, b, prob = extract_point_matches(la, src.patches[i], tgt.patches[j], threshold)
+            g2, a2, b2, p2 = extract_point_matches(la, src.patches[i], tgt.patches[j], threshold)
+            if points == "both":
+                g, a, b, prob = _union(g, a, b, prob, g2, a2, b2, p2)
+            else:
+                g, a, b, prob = g2, a2, b2, p2
         score = prob * sc[g] / sc.max().clamp(min=1e-12) if len(sc) else prob
         return MatchOutput(i, j, sc, S, g, a, b, score)
+
+
+def _union(g, a, b, p, g2, a2, b2, p2):
+    """The union of two point-match sets (group, src point, tgt point, score): a match in both is kept
+    once, with the larger score (``point_matching='both'``)."""
+    g, a, b, p = (torch.cat(v) for v in ((g, g2), (a, a2), (b, b2), (p, p2)))
+    if len(g) == 0:
+        return g, a, b, p
+    key = (g * (int(a.max()) + 1) + a) * (int(b.max()) + 1) + b
+    order = torch.argsort(p, descending=True, stable=True)
+    _, inv = torch.unique(key[order], return_inverse=True)
+    first = torch.full((int(inv.max()) + 1,), len(inv), dtype=torch.long)
+    first.scatter_reduce_(0, inv, torch.arange(len(inv)), reduce="amin")  # best-scored copy of each match
+    keep = torch.sort(order[first]).values
+    return g[keep], a[keep], b[keep], p[keep]
 
 
 def build_model(mcfg) -> GeGSPCR:
