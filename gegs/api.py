@@ -238,7 +238,7 @@ def register(source: Any, target: Any, *, config: RegistrationConfig | dict | No
     tgt, tgt64 = _checked(target, "target")
     T0 = None if init is None else _transform(init, "init")
     d = _distance(max_correspondence_distance, cfg)
-    pipe = Pipeline(cfg, observers)
+    pipe = Pipeline(cfg, observers, warm=False)  # one registration: load only what it uses (Pipeline)
     pair = Pair(src, tgt, None, {}, name=f"{src.name}_to_{tgt.name}")
     return pipe._enriched(pair, src64, tgt64, d, init=T0)
 
@@ -257,7 +257,7 @@ def register_pair(pair: Pair | str | os.PathLike, *, config: RegistrationConfig 
     checked, src64, tgt64 = _checked_pair(pair)
     T0 = None if init is None else _transform(init, "init")
     d = _distance(max_correspondence_distance, cfg)
-    return Pipeline(cfg, observers)._enriched(checked, src64, tgt64, d, init=T0)
+    return Pipeline(cfg, observers, warm=False)._enriched(checked, src64, tgt64, d, init=T0)
 
 __all__ = ["DISTANCE_VOXELS", "Pipeline", "RegistrationResult", "as_cloud", "evaluate_registration", "register",
            "register_pair"]

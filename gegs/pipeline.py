@@ -466,8 +466,9 @@ class _Run:
 
 
 def register(pair: Pair, config: RegistrationConfig | None = None, observers=(), **kw) -> RegistrationResult:
-    """One-shot convenience: ``Pipeline(config, observers).run(pair, **kw)``."""
-    return Pipeline(config, observers).run(pair, **kw)
+    """One-shot convenience: ``Pipeline(config, observers, warm=False).run(pair, **kw)`` (one run: only
+    what it uses is loaded; keep a :class:`Pipeline` to register many pairs)."""
+    return Pipeline(config, observers, warm=False).run(pair, **kw)
 
 
 class _Both:

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1] / "gegs"
 # A part may import parts of its own rank or lower. Rank 0 is the shared base every part may use.
 RANK = {
     "errors": 0, "config": 0, "types": 0, "geometry": 0, "io": 0, "metrics": 0, "baselines": 0, "events": 0,
-    "viz": 0, "_open3d": 0, "weights": 0, "files": 0,
+    "viz": 0, "_open3d": 0, "_malloc": 0, "weights": 0, "files": 0,
     "render": 1,
     "model": 2,
     "registration": 3,
