@@ -1,0 +1,137 @@
+"""Does the free space the other camera saw through separate correct poses from wrong ones? (issue #21)
+
+A scan from a depth camera says more than where surfaces are: along every ray it also says the space in
+front of the surface is empty. Under a wrong pose, part of one scan often lands in that empty space of the
+other (a kitchen laid onto another part of itself, two rooms whose floors touch); under the right pose
+only noise and moving things do. The issue's example: a pose 56 cm off, "registered, 50% of the source on
+the target", with 23% of its points in space the other camera saw through (2% at the true pose).
+
+:func:`free_space_violation` measures it for clouds in their cameras' frames (the RGB-D pairs' ``meta
+frame``; a fused map has no single viewpoint, so it does not apply there). This script reads it at the
+coarse poses of three matchers (learned with descriptor and with Sinkhorn point matching, training-free;
+coarse stage only, fallback off) on 7-Scenes pairs, and compares how well it and the shipped confidence
+separate correct poses (RRE < 15 deg, RTE < 30 cm) from wrong ones (ROC AUC). It chooses nothing: a
+measurement for the calibration (``benchmarks/success_gate.py``) to build on.
+
+    python benchmarks/free_space.py [--frames 400:500:5] [--bins 10-30,>=30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from learned_vs_fpfh import rgbd_pairs  # noqa: E402
+
+from gegs import metrics  # noqa: E402
+from gegs._malloc import tune_allocator  # noqa: E402
+from gegs.config import RegistrationConfig  # noqa: E402
+from gegs.data import shared_data_dir  # noqa: E402
+from gegs.geometry.se3 import apply  # noqa: E402
+from gegs.pipeline import Pipeline  # noqa: E402
+
+
+def depth_image(xyz: np.ndarray, cell: float):
+    """The nearest surface along each ray of a camera at the origin looking along +z: a grid over
+    (x/z, y/z) of ``cell`` (tangent units), the smallest z of the points in each cell (inf: none)."""
+    z = xyz[:, 2]
+    ok = z > 1e-6
+    u, v = xyz[ok, 0] / z[ok], xyz[ok, 1] / z[ok]
+    lo = np.array([u.min(), v.min()])
+    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
+    shape = ij.max(0) + 1
+    img = np.full(int(shape[0]) * int(shape[1]), np.inf)
+    np.minimum.at(img, ij[:, 0] * shape[1] + ij[:, 1], z[ok])
+    return img.reshape(shape), lo
+
+
+def violations_into(points: np.ndarray, depth, cell: float, margin: float, rel: float) -> tuple[int, int]:
+    """Of ``points`` (in the camera's frame) that fall on a ray where the camera saw a surface, how many lie
+    in front of it by more than ``margin + rel * z`` (in the space the camera saw through), and how many fell on such a ray."""
+    img, lo = depth
+    z = points[:, 2]
+    ok = z > 1e-6
+    u, v = points[ok, 0] / z[ok], points[ok, 1] / z[ok]
+    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
+    inside = (ij >= 0).all(1) & (ij[:, 0] < img.shape[0]) & (ij[:, 1] < img.shape[1])
+    zs = z[ok][inside]
+    zt = img[ij[inside, 0], ij[inside, 1]]
+    seen = np.isfinite(zt)
+    front = zs[seen] < zt[seen] - (margin + rel * zt[seen])
+    return int(front.sum()), int(seen.sum())
+
+
+def free_space_violation(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, cell: float = 0.004,
+                         margin: float = 0.05, rel: float = 0.02) -> float:
+    """The larger of the two fractions: source points (moved by ``T``) in the space the target camera saw
+    through, and target points (moved by ``T^-1``) in the source camera's. Both clouds in their own camera
+    frames (camera at the origin, looking along +z). ``cell`` 0.004 is ~0.23 deg, a few pixels of a
+    640 x 480 Kinect; ``margin`` + ``rel`` z covers depth noise (Kinect: ~1.5% of z)."""
+    a = violations_into(apply(T, src_xyz), depth_image(tgt_xyz, cell), cell, margin, rel)
+    b = violations_into(apply(np.linalg.inv(T), tgt_xyz), depth_image(src_xyz, cell), cell, margin, rel)
+    return max(a[0] / max(a[1], 1), b[0] / max(b[1], 1))
+
+
+def auc(pos: list[float], neg: list[float]) -> float:
+    """P(a random wrong pose scores above a random correct one) for a score that is high when wrong."""
+    if not pos or not neg:
+        return float("nan")
+    p, n = np.asarray(pos)[:, None], np.asarray(neg)[None, :]
+    return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", default="400:500:5")
+    ap.add_argument("--bins", default="10-30,>=30")
+    ap.add_argument("--every", type=int, default=1, help="every n-th pair")
+    args = ap.parse_args()
+    tune_allocator()
+    a, b, s = (int(x) for x in args.frames.split(":"))
+    root = shared_data_dir()
+    variants = {"learned": {"model": {"point_matching": "descriptor"}}, "sinkhorn": {"model": {"point_matching": "sinkhorn"}},
+                "fpfh": {"matcher": "fpfh"}}
+    pipes = {k: Pipeline(RegistrationConfig.from_dict({"matcher_fallback": False, "fine": {"enabled": False}, **v}))
+             for k, v in variants.items()}
+    bins = args.bins.split(",")
+    label = lambda o: "10-30" if o < 0.3 else ">=30"  # noqa: E731
+    rows = []
+    t0 = time.perf_counter()
+    pairs = [(g, p) for g, p in rgbd_pairs(root / "7scenes_redkitchen" / "seq_0_499", label, frames=list(range(a, b, s)))
+             if g in bins][::args.every]
+    for g, p in pairs:
+        gt = free_space_violation(p.src.xyz, p.tgt.xyz, p.T_gt)
+        for name, pipe in pipes.items():
+            r = pipe.run(p)
+            e = metrics.evaluate_pose(r.transform, p.T_gt)
+            rows.append((g, name, bool(e.success), free_space_violation(p.src.xyz, p.tgt.xyz, r.transform),
+                         float(r.confidence if r.confidence is not None else np.nan), gt))
+    print(f"{len(pairs)} pairs ({', '.join(bins)}), 3 matchers, {time.perf_counter() - t0:.0f} s\n")
+    print("| bin | poses | correct | wrong | free space at correct (median, p90) | at wrong (median, p10) | "
+          "at the truth (median, p90) | AUC free space | AUC 1 - confidence |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for g in bins + ["all"]:
+        sel = [r for r in rows if g == "all" or r[0] == g]
+        c = [r for r in sel if r[2]]
+        w = [r for r in sel if not r[2]]
+        q = lambda v, k: f"{np.percentile(v, k):.3f}" if v else "-"  # noqa: E731
+        print(f"| {g} | {len(sel)} | {len(c)} | {len(w)} | {q([r[3] for r in c], 50)}, {q([r[3] for r in c], 90)} | "
+              f"{q([r[3] for r in w], 50)}, {q([r[3] for r in w], 10)} | {q([r[5] for r in sel], 50)}, "
+              f"{q([r[5] for r in sel], 90)} | {auc([r[3] for r in w], [r[3] for r in c]):.3f} | "
+              f"{auc([1 - r[4] for r in w], [1 - r[4] for r in c]):.3f} |")
+    conf_wrong = [r for r in rows if not r[2] and r[4] >= 0.5]
+    print(f"\nwrong poses the shipped confidence puts at >= 0.5: {len(conf_wrong)}; their free space: "
+          + ", ".join(f"{r[3]:.3f}" for r in sorted(conf_wrong, key=lambda r: r[3])))
+    conf_right = [r for r in rows if r[2] and r[4] < 0.5]
+    print(f"correct poses it puts below 0.5: {len(conf_right)}; their free space: "
+          + ", ".join(f"{r[3]:.3f}" for r in sorted(conf_right, key=lambda r: r[3])))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
