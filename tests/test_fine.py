@@ -293,8 +293,11 @@ def test_exposure_correction_beats_the_literal_loss_under_a_gain_and_offset():
 @pytest.mark.slow  # > 30 s: make test-slow (CI runs it)
 def test_adam_through_the_rasterizer_moves_the_flat_wall_by_color():
     """The paper's solver (A.1): Adam on the twist through the rasterizer's backward, photometric term on.
-    On the flat wall (geometry leaves the slide free) it must move the pose by color: measured 2.0 deg /
-    7.2 cm -> 0.49 deg / 1.6 cm in 208 steps (21 s; LM: 0.04 deg / 0.10 cm in 23 iterations, 1.6 s)."""
+    On the flat wall (geometry leaves the slide free) it must move the pose by color, and the last,
+    geometry-only level must not walk it off again along the slide (Adam's steps are confined to the
+    directions a level constrains: solvers.constrained_directions). Measured 2.0 deg / 7.2 cm -> 0.011
+    deg / 0.13 mm in 208 steps (9 s; without the confinement 0.88 deg / 1.0 cm; LM: 0.04 deg / 0.10 cm in
+    23 iterations, 1.6 s)."""
     from gegs.data.synthetic import flat_wall_pair
 
     pair, T0 = flat_wall_pair(1, n_points=20_000)
@@ -304,6 +307,25 @@ def test_adam_through_the_rasterizer_moves_the_flat_wall_by_color():
     assert r.details["fine"]["photometric"]
     assert rte(r.transform, pair.T_gt) < rte(T0, pair.T_gt) / 3
     assert rre(r.transform, pair.T_gt) < rre(T0, pair.T_gt) / 3
+    assert rre(r.transform, pair.T_gt) < 0.1 and rte(r.transform, pair.T_gt) < 0.002
+
+
+def test_adam_steps_only_along_the_directions_a_level_constrains():
+    """A plane's point-to-plane Hessian constrains 3 of 6 directions (the normal's translation, the two
+    tilts): the projector keeps exactly those, and is None for a full-rank Hessian."""
+    from gegs.registration.fine.solvers import constrained_directions
+
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(-1, 1, (500, 2)), np.full(500, 2.0)]  # the plane z = 2
+    n = np.array([0.0, 0.0, 1.0])
+    J = np.c_[np.cross(xyz, n), np.tile(n, (500, 1))]  # d n.(exp(xi) p) / d(omega, v) = (p x n, n)
+    P = constrained_directions(J.T @ J, xyz, np.eye(4), 1e-4)
+    assert P is not None and np.isclose(np.trace(P), 3.0)
+    slide = np.array([0, 0, 0, 1.0, 0, 0])  # translation along the plane: free
+    push = np.array([0, 0, 0, 0, 0, 1.0])  # along the normal: constrained
+    assert np.allclose(P @ slide, 0, atol=1e-9) and np.allclose(P @ push, push, atol=1e-9)
+    full = np.diag([1.0, 2, 3, 4, 5, 6])
+    assert constrained_directions(full, xyz, np.eye(4), 1e-4) is None
 
 
 def test_opacity_normalized_color_removes_most_of_the_photometric_bias_at_the_exact_pose(icl):

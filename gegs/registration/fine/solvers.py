@@ -80,21 +80,52 @@ def adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual: 
                T: np.ndarray, steps: int, evaluate: Callable[[np.ndarray], dict[str, Any]],
                on_iteration: OnIteration, should_stop: Callable[[], bool] | None = None) -> LevelOutcome:
     """``steps`` Adam steps from ``T`` (:func:`adam_steps`); the pose of lowest loss seen, measured
-    against the start's loss by ``evaluate``. Every step is reported as accepted, with step 0."""
-    best_T, best_l = T.copy(), evaluate(T)["loss_total"]
-    for T_step, info in adam_steps(lv, views, tgt_render, gate, mutual, s, T, steps, should_stop):
+    against the start's loss by ``evaluate``. Every step is reported as accepted, with step 0.
+
+    Steps are confined to the directions the level's objective constrains at its start
+    (:func:`constrained_directions`): Adam divides each gradient component by its own running scale, so
+    along a direction the loss does not see (a flat wall's slide on a level without L_photo) it turns
+    noise-sized gradients into full-size steps and walks off. Measured on the flat wall: the color levels
+    took the pose to 0.008 deg / 0.1 mm and the geometry-only last level walked it to 0.88 deg / 1.0 cm;
+    LM does not (its step along such a direction is its gradient's, ~0)."""
+    start = evaluate(T)
+    best_T, best_l = T.copy(), start["loss_total"]
+    P = constrained_directions(start["H"], lv.src_xyz, T, s.degenerate_ratio)
+    for T_step, info in adam_steps(lv, views, tgt_render, gate, mutual, s, T, steps, should_stop, P):
         if info["loss_total"] < best_l:
             best_T, best_l = T_step.copy(), info["loss_total"]
         on_iteration(T_step, info, True, 0.0)
     return LevelOutcome(best_T)
 
 
+def constrained_directions(H: np.ndarray, src_xyz: np.ndarray, T: np.ndarray, ratio: float) -> np.ndarray | None:
+    """The projector (6, 6) onto the twist directions a level's Hessian ``H`` constrains: eigenvectors of
+    its unit-free form (rotation scaled by the source's radius about its centroid, as
+    :func:`.conditioning.degeneracy`) with eigenvalue above ``ratio`` times the largest. None when every
+    direction is constrained (or ``H`` is empty): no projection."""
+    H = np.asarray(H, dtype=np.float64)
+    if not np.isfinite(H).all() or np.abs(H).max() <= 0:
+        return None
+    x = np.asarray(src_xyz, np.float64) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    r = max(float(np.linalg.norm(x - x.mean(0), axis=1).mean()), 1e-6) if len(x) else 1.0
+    D = np.diag([r, r, r, 1.0, 1.0, 1.0])
+    e, V = np.linalg.eigh(D @ H @ D)
+    keep = e > ratio * max(e[-1], 1e-30)
+    if keep.all():
+        return None
+    Dinv = np.diag(1.0 / np.diag(D))
+    # in the scaled coordinates y = D^-1 xi the projector is V_k V_k^T; back in xi: D V_k V_k^T D^-1
+    return D @ V[:, keep] @ V[:, keep].T @ Dinv
+
+
 def adam_steps(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
-               T: np.ndarray, steps: int, should_stop=None) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
+               T: np.ndarray, steps: int, should_stop=None, project: np.ndarray | None = None
+               ) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
     """The paper's reading (A.1): gradient descent (Adam) on the twist through the rasterizer's
     backward for L_photo and through torch for L_geo; correspondences, masks and weights are refreshed
     every step and held fixed within it (no exposure correction: :func:`._photo_loss_torch`). Yields
-    (T, info) per step, T the pose the step's loss was taken at."""
+    (T, info) per step, T the pose the step's loss was taken at. ``project`` (6, 6): each step is
+    projected by it (:func:`constrained_directions`)."""
     xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
     lr = s.adam_lr * lv.voxel
     opt = torch.optim.Adam([xi], lr=lr)
@@ -123,5 +154,11 @@ def adam_steps(lv: Level, views: Views | None, tgt_render, gate: float, mutual: 
         if not loss.requires_grad:
             return
         loss.backward()
-        opt.step()
+        if project is None:
+            opt.step()
+        else:
+            before = xi.detach().clone()
+            opt.step()
+            with torch.no_grad():
+                xi.copy_(before + torch.from_numpy(project) @ (xi - before))
         yield T_cur, {"loss_geo": lg.item(), "loss_photo": lp.item(), "loss_total": loss.item(), "n_geo": int(len(i))}
