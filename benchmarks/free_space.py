@@ -14,6 +14,7 @@ separate correct poses (RRE < 15 deg, RTE < 30 cm) from wrong ones (ROC AUC). It
 measurement for the calibration (``benchmarks/success_gate.py``) to build on.
 
     python benchmarks/free_space.py [--frames 400:500:5] [--bins 10-30,>=30]
+    python benchmarks/free_space.py --rows benchmarks/results/gate_report_fine.json
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ def depth_image(xyz: np.ndarray, cell: float):
     (x/z, y/z) of ``cell`` (tangent units), the smallest z of the points in each cell (inf: none)."""
     z = xyz[:, 2]
     ok = z > 1e-6
+    if not ok.any():  # nothing in front of this "camera": not a scan in its camera's frame
+        return None
     u, v = xyz[ok, 0] / z[ok], xyz[ok, 1] / z[ok]
     lo = np.array([u.min(), v.min()])
     ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
@@ -53,6 +56,8 @@ def depth_image(xyz: np.ndarray, cell: float):
 def violations_into(points: np.ndarray, depth, cell: float, margin: float, rel: float) -> tuple[int, int]:
     """Of ``points`` (in the camera's frame) that fall on a ray where the camera saw a surface, how many lie
     in front of it by more than ``margin + rel * z`` (in the space the camera saw through), and how many fell on such a ray."""
+    if depth is None:
+        return 0, 0
     img, lo = depth
     z = points[:, 2]
     ok = z > 1e-6
@@ -74,6 +79,8 @@ def free_space_violation(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray
     640 x 480 Kinect; ``margin`` + ``rel`` z covers depth noise (Kinect: ~1.5% of z)."""
     a = violations_into(apply(T, src_xyz), depth_image(tgt_xyz, cell), cell, margin, rel)
     b = violations_into(apply(np.linalg.inv(T), tgt_xyz), depth_image(src_xyz, cell), cell, margin, rel)
+    if a[1] == 0 and b[1] == 0:  # no point of either cloud on a ray the other saw: nothing to say
+        return float("nan")
     return max(a[0] / max(a[1], 1), b[0] / max(b[1], 1))
 
 
@@ -85,12 +92,51 @@ def auc(pos: list[float], neg: list[float]) -> float:
     return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
 
 
+def camera_frame_rows(rows: list[dict]) -> list[dict]:
+    """The calibration rows whose clouds are single scans in their cameras' frames: all but the Open3D
+    fragments' (fused, no single viewpoint)."""
+    return [r for r in rows if "open3d" not in (r["pair"] + " " + r["group"]).lower()]
+
+
+def from_rows(path: str) -> int:
+    """The same comparison on ``benchmarks/success_gate.py --collect --fine`` rows (they record the free
+    space at the coarse and the refined pose): per matcher and bin, the free space of correct and wrong
+    coarse poses and the ROC AUC of it and of the shipped confidence. No registration runs."""
+    import json
+
+    from gegs.registration.confidence import ConfidenceModel, Evidence
+
+    shipped = ConfidenceModel.load()
+    rows = camera_frame_rows(json.loads(Path(path).read_text())["rows"])
+    print(f"{path}: {len(rows)} rows with camera-frame scans\n")
+    print("| matcher | bin | runs | correct | wrong | free space at correct (median, max) | at wrong (median, min) "
+          "| ROC AUC free space | ROC AUC shipped confidence |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for m in dict.fromkeys(r["matcher"] for r in rows):
+        for b in (">=30%", "10-30%", "none", "all"):
+            sel = [r for r in rows if r["matcher"] == m and (b == "all" or r["bin"] == b)]
+            if not sel:
+                continue
+            c = [r["free_space"] for r in sel if r["correct"]]
+            w = [r["free_space"] for r in sel if not r["correct"]]
+            conf = {id(r): shipped(Evidence(**r["evidence"]), m)[0] for r in sel}
+            cc = [1 - conf[id(r)] for r in sel if r["correct"]]
+            cw = [1 - conf[id(r)] for r in sel if not r["correct"]]
+            q = lambda v, f: f"{f(v):.3f}" if v else "-"  # noqa: E731
+            print(f"| {m} | {b} | {len(sel)} | {len(c)} | {len(w)} | {q(c, np.median)}, {q(c, max)} | "
+                  f"{q(w, np.median)}, {q(w, min)} | {auc(w, c):.3f} | {auc(cw, cc):.3f} |")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", default="400:500:5")
     ap.add_argument("--bins", default="10-30,>=30")
     ap.add_argument("--every", type=int, default=1, help="every n-th pair")
+    ap.add_argument("--rows", help="instead: read success_gate.py --collect --fine rows (no registration runs)")
     args = ap.parse_args()
+    if args.rows:
+        return from_rows(args.rows)
     tune_allocator()
     a, b, s = (int(x) for x in args.frames.split(":"))
     root = shared_data_dir()

@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+from free_space import free_space_violation  # noqa: E402
 from learned_vs_fpfh import rgbd_pairs, unseen_pairs  # noqa: E402
 
 from gegs import metrics  # noqa: E402
@@ -242,10 +243,14 @@ def collect(matchers: list[str], sources, path: Path, split: str, fine: bool = F
             res = pipe.run(pair)
             row = {"split": split, "group": group, "pair": pair.name, "matcher": m, "overlap": o,
                    "bin": "none" if group.startswith("neg") else bin_of(o), "evidence": res.details["evidence"],
-                   "seconds": res.timings.get("total", 0.0), "T_coarse": np.asarray(res.coarse_transform).tolist()}
+                   "seconds": res.timings.get("total", 0.0), "T_coarse": np.asarray(res.coarse_transform).tolist(),
+                   # benchmarks/free_space.py: meaningful where both clouds are single scans in their cameras'
+                   # frames (every source here but the Open3D fragments: see the group and pair names)
+                   "free_space": free_space_violation(pair.src.xyz, pair.tgt.xyz, res.coarse_transform)}
             if fine:
                 row.update(evidence_final=res.details.get("evidence_final", res.details["evidence"]),
-                           T_final=np.asarray(res.transform).tolist())
+                           T_final=np.asarray(res.transform).tolist(),
+                           free_space_final=free_space_violation(pair.src.xyz, pair.tgt.xyz, res.transform))
             if pair.T_gt is not None:
                 row.update(_correct(res.coarse_transform, pair))
                 if fine:
