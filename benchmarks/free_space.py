@@ -15,6 +15,7 @@ measurement for the calibration (``benchmarks/success_gate.py``) to build on.
 
     python benchmarks/free_space.py [--frames 400:500:5] [--bins 10-30,>=30]
     python benchmarks/free_space.py --rows benchmarks/results/gate_report_fine.json
+    python benchmarks/free_space.py --fit-check benchmarks/results/gate_{select,report}_fine.json
 """
 
 from __future__ import annotations
@@ -128,13 +129,73 @@ def from_rows(path: str) -> int:
     return 0
 
 
+def fit_check(select_path: str, report_path: str) -> int:
+    """What the free space would add to the confidence, measured before it is built in: per matcher, a
+    logistic model of today's evidence features and one with ``free_space`` (and whether it is known)
+    besides, both fitted on the select rows (camera-frame scans only), each with the lowest threshold at
+    which no wrong select pose passes, applied to the report rows: correct / wrong poses called
+    registered per bin, no-overlap pairs called registered, ROC AUC and ECE. (An exploration: the
+    shipped calibration's threshold rule, ``success_gate.py --fit``, pools the matchers.)"""
+    import json
+
+    from gegs.metrics import expected_calibration_error
+    from gegs.registration.confidence import Evidence, fit_logistic
+
+    def load(path):
+        return camera_frame_rows(json.loads(Path(path).read_text())["rows"])
+
+    sel, rep = load(select_path), load(report_path)
+    names = list(Evidence(**sel[0]["evidence"]).features())
+
+    def matrix(rows, with_fs):
+        out = []
+        for r in rows:
+            f = Evidence(**r["evidence"]).features()
+            v = [f[k] for k in names]
+            if with_fs:
+                fs = float(r.get("free_space", float("nan")))
+                v += [fs if np.isfinite(fs) else 0.0, 1.0 if np.isfinite(fs) else 0.0]
+            out.append(v)
+        return np.array(out)
+
+    print(f"fit on {select_path} ({len(sel)} camera-frame rows), report on {report_path} ({len(rep)})\n")
+    print("| matcher | features | threshold | >= 30%: correct called registered | wrong | 10-30%: correct called "
+          "registered | wrong | no overlap called registered | ROC AUC | ECE |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for m in dict.fromkeys(r["matcher"] for r in sel):
+        S = [r for r in sel if r["matcher"] == m]
+        R = [r for r in rep if r["matcher"] == m]
+        ys = np.array([r["correct"] for r in S], bool)
+        yr = np.array([r["correct"] for r in R], bool)
+        bins = np.array([r["bin"] for r in R])
+        for with_fs in (False, True):
+            nm = names + (["free_space", "free_space_known"] if with_fs else [])
+            mdl = fit_logistic(matrix(S, with_fs), ys.astype(float), nm)
+            ps = np.array([mdl(dict(zip(nm, x))) for x in matrix(S, with_fs)])
+            pr = np.array([mdl(dict(zip(nm, x))) for x in matrix(R, with_fs)])
+            thr = float(ps[~ys].max()) + 1e-9 if (~ys).any() else 0.5
+            cells = []
+            for b in (">=30%", "10-30%"):
+                c, w = yr & (bins == b), ~yr & (bins == b)
+                cells += [f"{int((pr[c] >= thr).sum())}/{int(c.sum())}", f"{int((pr[w] >= thr).sum())}/{int(w.sum())}"]
+            k = bins == "none"
+            cells.append(f"{int((pr[k] >= thr).sum())}/{int(k.sum())}")
+            print(f"| {m} | {'+ free space' if with_fs else 'today'} | {thr:.3f} | " + " | ".join(cells)
+                  + f" | {auc(list(1 - pr[~yr]), list(1 - pr[yr])):.3f} | {expected_calibration_error(pr, yr):.3f} |")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", default="400:500:5")
     ap.add_argument("--bins", default="10-30,>=30")
     ap.add_argument("--every", type=int, default=1, help="every n-th pair")
     ap.add_argument("--rows", help="instead: read success_gate.py --collect --fine rows (no registration runs)")
+    ap.add_argument("--fit-check", nargs=2, metavar=("SELECT_ROWS", "REPORT_ROWS"),
+                    help="instead: fit with and without the free space on SELECT_ROWS, report on REPORT_ROWS")
     args = ap.parse_args()
+    if args.fit_check:
+        return fit_check(*args.fit_check)
     if args.rows:
         return from_rows(args.rows)
     tune_allocator()
