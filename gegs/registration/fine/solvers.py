@@ -24,6 +24,7 @@ import torch
 
 from gegs.config import FineConfig
 from gegs.geometry.se3 import rotation_angle, se3_exp
+from gegs.registration.fine.conditioning import constrained_directions
 from gegs.registration.fine.geometric import nearest_pairs
 from gegs.registration.fine.levels import Level
 from gegs.registration.fine.photometric import _photo_loss_torch, _photo_weights, _twist_matrix
@@ -98,26 +99,6 @@ def adam_level(lv: Level, views: Views | None, tgt_render, gate: float, mutual: 
     return LevelOutcome(best_T)
 
 
-def constrained_directions(H: np.ndarray, src_xyz: np.ndarray, T: np.ndarray, ratio: float) -> np.ndarray | None:
-    """The projector (6, 6) onto the twist directions a level's Hessian ``H`` constrains: eigenvectors of
-    its unit-free form (rotation scaled by the source's radius about its centroid, as
-    :func:`.conditioning.degeneracy`) with eigenvalue above ``ratio`` times the largest. None when every
-    direction is constrained (or ``H`` is empty): no projection."""
-    H = np.asarray(H, dtype=np.float64)
-    if not np.isfinite(H).all() or np.abs(H).max() <= 0:
-        return None
-    x = np.asarray(src_xyz, np.float64) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
-    r = max(float(np.linalg.norm(x - x.mean(0), axis=1).mean()), 1e-6) if len(x) else 1.0
-    D = np.diag([r, r, r, 1.0, 1.0, 1.0])
-    e, V = np.linalg.eigh(D @ H @ D)
-    keep = e > ratio * max(e[-1], 1e-30)
-    if keep.all():
-        return None
-    Dinv = np.diag(1.0 / np.diag(D))
-    # in the scaled coordinates y = D^-1 xi the projector is V_k V_k^T; back in xi: D V_k V_k^T D^-1
-    return D @ V[:, keep] @ V[:, keep].T @ Dinv
-
-
 def adam_steps(lv: Level, views: Views | None, tgt_render, gate: float, mutual: bool, s: FineConfig,
                T: np.ndarray, steps: int, should_stop=None, project: np.ndarray | None = None
                ) -> Iterator[tuple[np.ndarray, dict[str, Any]]]:
@@ -125,7 +106,7 @@ def adam_steps(lv: Level, views: Views | None, tgt_render, gate: float, mutual: 
     backward for L_photo and through torch for L_geo; correspondences, masks and weights are refreshed
     every step and held fixed within it (no exposure correction: :func:`._photo_loss_torch`). Yields
     (T, info) per step, T the pose the step's loss was taken at. ``project`` (6, 6): each step is
-    projected by it (:func:`constrained_directions`)."""
+    projected by it (:func:`.conditioning.constrained_directions`)."""
     xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
     lr = s.adam_lr * lv.voxel
     opt = torch.optim.Adam([xi], lr=lr)
