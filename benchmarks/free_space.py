@@ -6,7 +6,7 @@ other (a kitchen laid onto another part of itself, two rooms whose floors touch)
 only noise and moving things do. The issue's example: a pose 56 cm off, "registered, 50% of the source on
 the target", with 23% of its points in space the other camera saw through (2% at the true pose).
 
-:func:`free_space_violation` measures it for clouds in their cameras' frames (the RGB-D pairs' ``meta
+:func:`gegs.registration.visibility.free_space_violation` measures it for clouds in their cameras' frames (the RGB-D pairs' ``meta
 frame``; a fused map has no single viewpoint, so it does not apply there). This script reads it at the
 coarse poses of three matchers (learned with descriptor and with Sinkhorn point matching, training-free;
 coarse stage only, fallback off) on 7-Scenes pairs, and compares how well it and the shipped confidence
@@ -34,55 +34,8 @@ from gegs import metrics  # noqa: E402
 from gegs._malloc import tune_allocator  # noqa: E402
 from gegs.config import RegistrationConfig  # noqa: E402
 from gegs.data import shared_data_dir  # noqa: E402
-from gegs.geometry.se3 import apply  # noqa: E402
 from gegs.pipeline import Pipeline  # noqa: E402
-
-
-def depth_image(xyz: np.ndarray, cell: float):
-    """The nearest surface along each ray of a camera at the origin looking along +z: a grid over
-    (x/z, y/z) of ``cell`` (tangent units), the smallest z of the points in each cell (inf: none)."""
-    z = xyz[:, 2]
-    ok = z > 1e-6
-    if not ok.any():  # nothing in front of this "camera": not a scan in its camera's frame
-        return None
-    u, v = xyz[ok, 0] / z[ok], xyz[ok, 1] / z[ok]
-    lo = np.array([u.min(), v.min()])
-    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
-    shape = ij.max(0) + 1
-    img = np.full(int(shape[0]) * int(shape[1]), np.inf)
-    np.minimum.at(img, ij[:, 0] * shape[1] + ij[:, 1], z[ok])
-    return img.reshape(shape), lo
-
-
-def violations_into(points: np.ndarray, depth, cell: float, margin: float, rel: float) -> tuple[int, int]:
-    """Of ``points`` (in the camera's frame) that fall on a ray where the camera saw a surface, how many lie
-    in front of it by more than ``margin + rel * z`` (in the space the camera saw through), and how many fell on such a ray."""
-    if depth is None:
-        return 0, 0
-    img, lo = depth
-    z = points[:, 2]
-    ok = z > 1e-6
-    u, v = points[ok, 0] / z[ok], points[ok, 1] / z[ok]
-    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
-    inside = (ij >= 0).all(1) & (ij[:, 0] < img.shape[0]) & (ij[:, 1] < img.shape[1])
-    zs = z[ok][inside]
-    zt = img[ij[inside, 0], ij[inside, 1]]
-    seen = np.isfinite(zt)
-    front = zs[seen] < zt[seen] - (margin + rel * zt[seen])
-    return int(front.sum()), int(seen.sum())
-
-
-def free_space_violation(src_xyz: np.ndarray, tgt_xyz: np.ndarray, T: np.ndarray, cell: float = 0.004,
-                         margin: float = 0.05, rel: float = 0.02) -> float:
-    """The larger of the two fractions: source points (moved by ``T``) in the space the target camera saw
-    through, and target points (moved by ``T^-1``) in the source camera's. Both clouds in their own camera
-    frames (camera at the origin, looking along +z). ``cell`` 0.004 is ~0.23 deg, a few pixels of a
-    640 x 480 Kinect; ``margin`` + ``rel`` z covers depth noise (Kinect: ~1.5% of z)."""
-    a = violations_into(apply(T, src_xyz), depth_image(tgt_xyz, cell), cell, margin, rel)
-    b = violations_into(apply(np.linalg.inv(T), tgt_xyz), depth_image(src_xyz, cell), cell, margin, rel)
-    if a[1] == 0 and b[1] == 0:  # no point of either cloud on a ray the other saw: nothing to say
-        return float("nan")
-    return max(a[0] / max(a[1], 1), b[0] / max(b[1], 1))
+from gegs.registration.visibility import free_space_violation  # noqa: E402
 
 
 def auc(pos: list[float], neg: list[float]) -> float:
@@ -96,7 +49,9 @@ def auc(pos: list[float], neg: list[float]) -> float:
 def camera_frame_rows(rows: list[dict]) -> list[dict]:
     """The calibration rows whose clouds are single scans in their cameras' frames: all but the Open3D
     fragments' (fused, no single viewpoint)."""
-    return [r for r in rows if "open3d" not in (r["pair"] + " " + r["group"]).lower()]
+    from success_gate import camera_frame
+
+    return [r for r in rows if camera_frame(r)]
 
 
 def from_rows(path: str) -> int:
@@ -105,7 +60,9 @@ def from_rows(path: str) -> int:
     coarse poses and the ROC AUC of it and of the shipped confidence. No registration runs."""
     import json
 
-    from gegs.registration.confidence import ConfidenceModel, Evidence
+    from success_gate import evidence
+
+    from gegs.registration.confidence import ConfidenceModel
 
     shipped = ConfidenceModel.load()
     rows = camera_frame_rows(json.loads(Path(path).read_text())["rows"])
@@ -118,9 +75,9 @@ def from_rows(path: str) -> int:
             sel = [r for r in rows if r["matcher"] == m and (b == "all" or r["bin"] == b)]
             if not sel:
                 continue
-            c = [r["free_space"] for r in sel if r["correct"]]
-            w = [r["free_space"] for r in sel if not r["correct"]]
-            conf = {id(r): shipped(Evidence(**r["evidence"]), m)[0] for r in sel}
+            c = [evidence(r).free_space for r in sel if r["correct"]]
+            w = [evidence(r).free_space for r in sel if not r["correct"]]
+            conf = {id(r): shipped(evidence(r), m)[0] for r in sel}
             cc = [1 - conf[id(r)] for r in sel if r["correct"]]
             cw = [1 - conf[id(r)] for r in sel if not r["correct"]]
             q = lambda v, f: f"{f(v):.3f}" if v else "-"  # noqa: E731
@@ -131,32 +88,27 @@ def from_rows(path: str) -> int:
 
 def fit_check(select_path: str, report_path: str) -> int:
     """What the free space would add to the confidence, measured before it is built in: per matcher, a
-    logistic model of today's evidence features and one with ``free_space`` (and whether it is known)
+    logistic model of the evidence features without the free space and one with it
     besides, both fitted on the select rows (camera-frame scans only), each with the lowest threshold at
     which no wrong select pose passes, applied to the report rows: correct / wrong poses called
     registered per bin, no-overlap pairs called registered, ROC AUC and ECE. (An exploration: the
     shipped calibration's threshold rule, ``success_gate.py --fit``, pools the matchers.)"""
     import json
 
+    from success_gate import evidence
+
     from gegs.metrics import expected_calibration_error
-    from gegs.registration.confidence import Evidence, fit_logistic
+    from gegs.registration.confidence import fit_logistic
 
     def load(path):
         return camera_frame_rows(json.loads(Path(path).read_text())["rows"])
 
     sel, rep = load(select_path), load(report_path)
-    names = list(Evidence(**sel[0]["evidence"]).features())
+    fs_names = ["free_space"]
+    names = [k for k in evidence(sel[0]).features() if k not in ("free_space", "log_free_space")]
 
     def matrix(rows, with_fs):
-        out = []
-        for r in rows:
-            f = Evidence(**r["evidence"]).features()
-            v = [f[k] for k in names]
-            if with_fs:
-                fs = float(r.get("free_space", float("nan")))
-                v += [fs if np.isfinite(fs) else 0.0, 1.0 if np.isfinite(fs) else 0.0]
-            out.append(v)
-        return np.array(out)
+        return np.array([[evidence(r).features()[k] for k in names + (fs_names if with_fs else [])] for r in rows])
 
     print(f"fit on {select_path} ({len(sel)} camera-frame rows), report on {report_path} ({len(rep)})\n")
     print("| matcher | features | threshold | >= 30%: correct called registered | wrong | 10-30%: correct called "
@@ -169,7 +121,7 @@ def fit_check(select_path: str, report_path: str) -> int:
         yr = np.array([r["correct"] for r in R], bool)
         bins = np.array([r["bin"] for r in R])
         for with_fs in (False, True):
-            nm = names + (["free_space", "free_space_known"] if with_fs else [])
+            nm = names + (fs_names if with_fs else [])
             mdl = fit_logistic(matrix(S, with_fs), ys.astype(float), nm)
             ps = np.array([mdl(dict(zip(nm, x))) for x in matrix(S, with_fs)])
             pr = np.array([mdl(dict(zip(nm, x))) for x in matrix(R, with_fs)])

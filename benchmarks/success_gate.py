@@ -19,12 +19,16 @@ that do not overlap is not. Three steps, each resumable from its JSON:
      overlap), against the ICL-NUIM / Open3D clouds, unrelated synthetic rooms (9100+ vs 9200+).
    With ``--fine`` every pose is also refined (the fine stage, its rule-out at 0) and the row holds the
    evidence read again at the refined pose, whether that pose is correct, and both poses.
-2. ``--fit ROWS.json --out FILE``: one logistic model per matcher on the select rows, the success
-   threshold (the lowest at which at most 1% of wrong poses and no no-overlap pair pass, pooled over
-   the matchers) and the fine stage's rule-out (the confidence 99% of correct poses reach), written
-   with their provenance (``gegs/weights/confidence.json`` is the shipped one). On ``--fine`` rows also a
-   model of the evidence at the refined pose (``final_models``, what a result's confidence then is), the
-   threshold chosen on that confidence.
+2. ``--fit ROWS.json --out FILE``: logistic models per matcher on the select rows (without the free
+   space, and with it where the rows' clouds carry their viewpoint), the success threshold (the lowest at
+   which at most 1% of wrong poses and no no-overlap pair pass, pooled over the matchers and over every
+   row with and without its free space) and the fine stage's rule-out (the confidence 99% of correct
+   poses reach), written with their provenance (``gegs/weights/confidence.json`` is the shipped one). On
+   ``--fine`` rows also models of the evidence at the refined pose (``--final both|free_space|none``),
+   the threshold chosen on the confidence a user then gets. ``--drop`` leaves features out.
+   ``--cv ROWS.json``: the same choices by grouped 5-fold cross-validation on select (how they were made).
+   ``--refresh-free-space ROWS.json SPLIT``: the free space read again at the rows' poses for several
+   silhouette reaches (no registration runs); ``--reach R`` then fits / reports / cross-validates with it.
 3. ``--report ROWS.json [--model FILE]``: per matcher and overlap bin (>= 30%, 10-30%, below 10%,
    none): correct poses called registered, wrong poses called registered, no-overlap pairs called
    registered, the expected calibration error (ECE, 10 bins) and a reliability table (predicted vs
@@ -34,6 +38,9 @@ that do not overlap is not. Three steps, each resumable from its JSON:
     python benchmarks/success_gate.py --quick          # a fifth of the pairs (a smoke run, not a result)
     python benchmarks/success_gate.py --collect report --json out/gate_report.json
     python benchmarks/success_gate.py --report out/gate_report.json --model my_confidence.json
+    python benchmarks/success_gate.py --cv benchmarks/results/gate_select_fine.json   # the choices, on select
+    python benchmarks/success_gate.py --fit benchmarks/results/gate_select_fine.json --final free_space \
+        --drop log_free_space --out gegs/weights/confidence.json                       # the shipped calibration
 
 To recalibrate on your own data: collect rows on pairs with ground truth (the ``collect`` function
 takes any ``(group, Pair)`` iterable: a group starting with ``neg`` marks a pair without overlap), fit,
@@ -53,7 +60,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from free_space import free_space_violation  # noqa: E402
 from learned_vs_fpfh import rgbd_pairs, unseen_pairs  # noqa: E402
 
 from gegs import metrics  # noqa: E402
@@ -243,14 +249,10 @@ def collect(matchers: list[str], sources, path: Path, split: str, fine: bool = F
             res = pipe.run(pair)
             row = {"split": split, "group": group, "pair": pair.name, "matcher": m, "overlap": o,
                    "bin": "none" if group.startswith("neg") else bin_of(o), "evidence": res.details["evidence"],
-                   "seconds": res.timings.get("total", 0.0), "T_coarse": np.asarray(res.coarse_transform).tolist(),
-                   # benchmarks/free_space.py: meaningful where both clouds are single scans in their cameras'
-                   # frames (every source here but the Open3D fragments: see the group and pair names)
-                   "free_space": free_space_violation(pair.src.xyz, pair.tgt.xyz, res.coarse_transform)}
-            if fine:
+                   "seconds": res.timings.get("total", 0.0), "T_coarse": np.asarray(res.coarse_transform).tolist()}
+            if fine:  # (the evidence holds the free space where the pipeline reads it: estimator.free_space)
                 row.update(evidence_final=res.details.get("evidence_final", res.details["evidence"]),
-                           T_final=np.asarray(res.transform).tolist(),
-                           free_space_final=free_space_violation(pair.src.xyz, pair.tgt.xyz, res.transform))
+                           T_final=np.asarray(res.transform).tolist())
             if pair.T_gt is not None:
                 row.update(_correct(res.coarse_transform, pair))
                 if fine:
@@ -268,9 +270,75 @@ def collect(matchers: list[str], sources, path: Path, split: str, fine: bool = F
     return rows
 
 
+def refresh_free_space(path: Path, split: str, reaches=(0, 1, 2, 4), quick: bool = False) -> list[dict]:
+    """Read the free space again at each row's coarse and refined poses (``T_coarse``, ``T_final``) for
+    several silhouette reaches (:mod:`gegs.registration.visibility`), without registering again: the
+    split's pairs are rebuilt (the same generators, matched by name) and each row gets
+    ``free_space_by_reach`` {reach: [coarse, refined]} (NaN where the clouds carry no viewpoint) and its
+    evidence the value at the library's default reach."""
+    from gegs.registration.visibility import REACH, FreeSpace
+
+    rows = json.loads(path.read_text())["rows"]
+    by_pair: dict[str, list[dict]] = {}
+    for r in rows:
+        by_pair.setdefault(r["pair"], []).append(r)
+    root = shared_data_dir()
+    t0 = time.perf_counter()
+    for k, (_, pair) in enumerate((select_pairs if split == "select" else report_pairs)(root, quick)):
+        for reach in reaches:
+            fs = FreeSpace.of(pair) if pair.src.sensor is not None and pair.tgt.sensor is not None else None
+            if fs is not None and reach != REACH:
+                fs = FreeSpace(pair.src.xyz, pair.tgt.xyz, pair.src.sensor, pair.tgt.sensor, reach=reach)
+            for r in by_pair.get(pair.name, []):
+                vals = [float(fs(np.array(r[T]))) if fs is not None and T in r else float("nan")
+                        for T in ("T_coarse", "T_final")]
+                r.setdefault("free_space_by_reach", {})[str(reach)] = [None if not np.isfinite(v) else v for v in vals]
+                if reach == REACH:
+                    r["evidence"]["free_space"] = vals[0] if np.isfinite(vals[0]) else None
+                    if "evidence_final" in r:
+                        r["evidence_final"]["free_space"] = vals[1] if np.isfinite(vals[1]) else None
+        if k % 20 == 0:
+            print(f"{split}: {k + 1} pairs, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    missing = [r["pair"] for r in rows if "free_space_by_reach" not in r]
+    if missing:
+        raise SystemExit(f"{len(missing)} rows' pairs were not rebuilt (e.g. {missing[0]}): a different split?")
+    path.write_text(json.dumps({"rows": rows}))
+    return rows
+
+
+def use_reach(rows: list[dict], reach: int) -> list[dict]:
+    """The rows with their evidence's free space at another reach (from ``free_space_by_reach``)."""
+    out = []
+    for r in rows:
+        v = r.get("free_space_by_reach", {}).get(str(reach))
+        if v is None:
+            raise SystemExit(f"row {r['pair']}: no free space at reach {reach} (run --refresh-free-space)")
+        r = {**r, "evidence": {**r["evidence"], "free_space": v[0]}}
+        if "evidence_final" in r:
+            r["evidence_final"] = {**r["evidence_final"], "free_space": v[1]}
+        out.append(r)
+    return out
+
+
 # -------------------------------------------------------------------------------------------------- fit
 def evidence(row: dict, final: bool = False) -> Evidence:
-    return Evidence(**row["evidence_final" if final else "evidence"])
+    """The row's evidence. Rows collected before the pipeline read the free space itself (2026-12-22)
+    hold it beside the evidence (``free_space``, ``free_space_final``, measured on every pair as if its
+    clouds were camera-frame scans): it is taken where the pipeline now reads it (both clouds carry their
+    viewpoint: every source here but the Open3D fragments, see :func:`camera_frame`) and NaN elsewhere.
+    (Those rows measured the coarse free space after the Gaussian registration, the pipeline at the
+    estimator's pose it judges; the two differ by that stage's few-centimetre step.)"""
+    d = dict(row["evidence_final" if final else "evidence"])
+    if "free_space" not in d:  # (hide_free_space sets it to None: kept)
+        v = row.get("free_space_final" if final else "free_space")
+        d["free_space"] = float(v) if v is not None and camera_frame(row) else None
+    return Evidence.from_json(d)
+
+
+def camera_frame(row: dict) -> bool:
+    """Both clouds of the row's pair are scans that carry their viewpoint: all but the Open3D fragments
+    (fused, in a world frame), whose pair file says nothing of a camera."""
+    return "open3d" not in (row["pair"] + " " + row["group"]).lower()
 
 
 def has_final(rows: list[dict]) -> bool:
@@ -278,8 +346,8 @@ def has_final(rows: list[dict]) -> bool:
     return bool(rows) and all("evidence_final" in r for r in rows)
 
 
-def _logistic_per_matcher(rows: list[dict], final: bool, l2: float) -> dict:
-    names = list(evidence(rows[0], final).features())
+def _logistic_per_matcher(rows: list[dict], final: bool, l2: float, drop: tuple = ()) -> dict:
+    names = [f for f in evidence(rows[0], final).features() if f not in drop]
     y_key = "correct_final" if final else "correct"
     models = {}
     for m in dict.fromkeys(r["matcher"] for r in rows):
@@ -290,21 +358,53 @@ def _logistic_per_matcher(rows: list[dict], final: bool, l2: float) -> dict:
     return models
 
 
-def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
-    """The coarse model per matcher (and, on ``--fine`` rows, the model of the evidence at the refined
-    pose); the success threshold on the confidence a user gets (the final one where there is one), the
-    rule-out on the coarse one (it decides whether the fine stage runs)."""
-    final = has_final(rows)
-    models = _logistic_per_matcher(rows, False, l2)
+FREE_SPACE = ("free_space", "log_free_space")
+
+
+def hide_free_space(rows: list[dict]) -> list[dict]:
+    """The rows as a user whose clouds carry no viewpoint (a fused map, a plain file) would have them."""
+    out = []
+    for r in rows:
+        r = {**r, "free_space": None, "free_space_final": None}
+        for k in ("evidence", "evidence_final"):
+            if k in r:
+                r[k] = {**r[k], "free_space": None}
+        out.append(r)
+    return out
+
+
+def fit(rows: list[dict], source: str, l2: float = 1.0, drop: tuple = (), final: bool | str | None = None
+        ) -> ConfidenceModel:
+    """The coarse models per matcher, without the free space and (where rows have it) with it; on
+    ``--fine`` rows also the models of the evidence at the refined pose. The success threshold on the
+    confidence a user gets (the final one where there is one), the rule-out on the coarse one (it decides
+    whether the fine stage runs); both chosen over every row twice, as it is and with its free space
+    hidden, so one threshold holds for clouds with and without a viewpoint. ``drop``: features left out
+    (``free_space``: no free-space models); ``final``: which models of the refined pose (None / True:
+    both, with and without the free space; ``'free_space'``: only with it, so clouds without a viewpoint
+    keep their coarse verdict; False: none)."""
+    fs_final_only = final == "free_space"
+    final = has_final(rows) if final is None else bool(final) and has_final(rows)
+    plain = tuple(drop) + FREE_SPACE
+    known = [r for r in rows if np.isfinite(evidence(r).free_space)]
+    with_fs = bool(known) and not set(FREE_SPACE) <= set(drop)
+    models = _logistic_per_matcher(rows, False, l2, plain)
     data = {"models": models, "default": "fpfh" if "fpfh" in models else next(iter(models)), "threshold": 0.5,
             "rule_out": 0.1}
+    if with_fs:
+        data["free_space_models"] = _logistic_per_matcher(known, False, l2, tuple(drop))
     if final:
-        data["final_models"] = _logistic_per_matcher(rows, True, l2)
+        if not fs_final_only:
+            data["final_models"] = _logistic_per_matcher(rows, True, l2, plain)
+        known_final = [r for r in rows if np.isfinite(evidence(r, True).free_space)]
+        if with_fs and known_final:
+            data["free_space_final_models"] = _logistic_per_matcher(known_final, True, l2, tuple(drop))
     model = ConfidenceModel(data)
-    p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
+    views = rows + hide_free_space(rows) if with_fs else rows
+    p0, c0 = predict(model, views), np.array([r["correct"] for r in views])
     model.rule_out = float(np.floor(100 * (np.percentile(p0[c0], 1) if c0.any() else 0.1)) / 100)
-    p, correct = users_view(model, rows)
-    neg = np.array([r["bin"] == "none" for r in rows])
+    p, correct = users_view(model, views)
+    neg = np.array([r["bin"] == "none" for r in views])
     wrong = ~correct & ~neg  # wrong poses of overlapping pairs (the report's column); no-overlap ones apart
     grid = np.round(np.arange(0.05, 1.0, 0.01), 2)
     ok = [t for t in grid if (p[wrong] >= t).mean() <= 0.01 and not (p[neg] >= t).any()]
@@ -317,10 +417,11 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
         commit = ""
     model.provenance = {
         "fitted": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "by": "benchmarks/success_gate.py --fit",
-        "rows": source, "commit": commit, "l2": l2, "criterion": "correct = RRE < 15 deg and RTE < 30 cm",
+        "rows": source, "commit": commit, "l2": l2, "dropped_features": list(drop), "criterion": "correct = RRE < 15 deg and RTE < 30 cm",
         "threshold_rule": "lowest threshold at which <= 1% of wrong poses of overlapping pairs and no no-overlap "
-                          "pair pass (pooled over the matchers)"
-                          + ("; on the confidence at the refined pose (final_models)" if final else ""),
+                          "pair pass (pooled over the matchers"
+                          + (", every row with and without its free space)" if with_fs else ")")
+                          + ("; on the confidence at the refined pose where a model reads it" if final else ""),
         "rule_out_rule": "the 1st percentile of correct coarse poses' confidence (the fine stage runs from there)",
         "counts": {m: {"rows": sum(r["matcher"] == m for r in rows), "correct": sum(r["matcher"] == m and r["correct"]
                                                                                     for r in rows),
@@ -332,23 +433,56 @@ def fit(rows: list[dict], source: str, l2: float = 1.0) -> ConfidenceModel:
 
 
 def predict(model: ConfidenceModel, rows: list[dict], final: bool = False) -> np.ndarray:
-    return np.array([model(evidence(r, final), r["matcher"], final=final)[0] for r in rows])
+    """Each row's confidence (``final``: of the refined pose's evidence; NaN where no family reads it)."""
+    return np.array([model(evidence(r, final), r["matcher"], final=final)[0]
+                     if model.family(evidence(r, final), final) is not None else np.nan for r in rows])
 
 
 def users_view(model: ConfidenceModel, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """(confidence, correct) as the pipeline gives them: on ``--fine`` rows with a model of the refined
-    pose, a pose whose coarse confidence is below the rule-out is not refined (its confidence and pose
-    stay the coarse ones), every other one is judged after refinement; else the coarse pose alone."""
+    """(confidence, correct) as the pipeline gives them: on ``--fine`` rows, a pose whose coarse confidence
+    is below the rule-out is not refined (its confidence and pose stay the coarse ones); every other one
+    is judged after refinement where a family of the calibration reads the refined pose's evidence
+    (:meth:`ConfidenceModel.family`), else at the coarse pose (its pose still the refined one: the
+    coarse verdict stands for it)."""
     p0, c0 = predict(model, rows), np.array([r["correct"] for r in rows])
-    if not (has_final(rows) and model.final_models):
+    if not (has_final(rows) and model.reads_the_fine_pose):
         return p0, c0
     refined = p0 >= model.rule_out
-    p1, c1 = predict(model, rows, True), np.array([r["correct_final"] for r in rows])
-    return np.where(refined, p1, p0), np.where(refined, c1, c0)
+    judged = np.array([model.family(evidence(r, True), final=True) is not None for r in rows])
+    p1 = np.array([model(evidence(r, True), r["matcher"], final=True)[0] if j else p for r, j, p in zip(rows, judged, p0)])
+    c1 = np.array([r["correct_final"] for r in rows])
+    return np.where(refined & judged, p1, p0), np.where(refined, c1, c0)
 
 
 # ----------------------------------------------------------------------------------------------- report
 ece = metrics.expected_calibration_error
+
+
+def cross_validate(rows: list[dict], folds: int = 5, **fit_args) -> str:
+    """How a calibration choice (``fit_args``: ``drop``, ``final``, ``l2``) does on pairs it was not fitted
+    on, *within* the select split, so choices are made without the report split: the pairs are dealt into
+    ``folds`` groups (both matchers' rows of a pair together); each group is judged by the model (and
+    threshold) fitted on the others; the pooled verdicts per bin, as :func:`report` counts them."""
+    pairs = sorted({r["pair"] for r in rows})
+    fold_of = {p: k % folds for k, p in enumerate(np.random.default_rng(0).permutation(pairs))}
+    p_all = np.zeros(len(rows))
+    y_all = np.zeros(len(rows), bool)
+    passed = np.zeros(len(rows), bool)
+    for k in range(folds):
+        test = np.array([fold_of[r["pair"]] == k for r in rows])
+        model = fit([r for r, t in zip(rows, test) if not t], "cv", **fit_args)
+        held = [r for r, t in zip(rows, test) if t]
+        p, y = users_view(model, held)
+        p_all[test], y_all[test], passed[test] = p, y, p >= model.threshold
+    b = np.array([r["bin"] for r in rows])
+    m = np.array([r["matcher"] for r in rows])
+    cells = []
+    for name in (">=30%", "10-30%"):
+        k = b == name
+        cells += [_rate(k & y_all, passed), _rate(k & ~y_all, passed)]
+    cells.append(_rate(b == "none", passed))
+    eces = [f"{ece(p_all[m == x], y_all[m == x]):.3f}" for x in dict.fromkeys(m)]
+    return " | ".join(cells) + f" | {ece(p_all, y_all):.3f} ({', '.join(eces)}) |"
 
 
 def _rate(mask: np.ndarray, passed: np.ndarray) -> str:
@@ -358,7 +492,7 @@ def _rate(mask: np.ndarray, passed: np.ndarray) -> str:
 def report(rows: list[dict], model: ConfidenceModel, png: str = "") -> str:
     """The tables of the confidence a user gets: at the refined pose on ``--fine`` rows with a model that
     reads it (the pose and its correctness after the fine stage), else at the coarse pose."""
-    final = has_final(rows) and bool(model.final_models)
+    final = has_final(rows) and model.reads_the_fine_pose
     out = [f"threshold {model.threshold:.2f} (success = confidence >= it), fine stage from {model.rule_out:.2f}; "
            + ("the confidence at the refined pose (the coarse one where the fine stage is ruled out)" if final
               else "the confidence at the coarse pose")]
@@ -424,9 +558,20 @@ def main() -> int:
     ap.add_argument("--json", default="", help="rows file (default out/gate_SPLIT.json)")
     ap.add_argument("--fit", default="", help="fit on these rows")
     ap.add_argument("--out", default="", help="--fit: write the model here (default: print only)")
+    ap.add_argument("--drop", default="", help="--fit: leave these features out (comma-separated)")
+    ap.add_argument("--final", choices=("both", "free_space", "none"), default="both",
+                    help="--fit: models of the refined pose: with and without the free space, only with it, none")
+    ap.add_argument("--l2", type=float, default=1.0, help="--fit: L2 penalty on the standardized weights")
     ap.add_argument("--report", default="", help="report on these rows")
+    ap.add_argument("--cv", default="", help="cross-validate the calibration choices on these (select) rows")
+    ap.add_argument("--refresh-free-space", nargs=2, metavar=("ROWS", "SPLIT"),
+                    help="read the free space again at the rows' poses for several reaches (no registration)")
+    ap.add_argument("--reach", type=int, default=None,
+                    help="--fit / --report / --cv: the free space at this reach (rows from --refresh-free-space)")
     ap.add_argument("--model", default="", help="the calibration to report (default the shipped one)")
     ap.add_argument("--png", default="", help="--report: also draw the reliability diagram here")
+    ap.add_argument("--hide-free-space", action="store_true",
+                    help="--report / --cv: as for clouds that carry no viewpoint (the free space not known)")
     ap.add_argument("--quick", action="store_true", help="a fifth of the pairs (a smoke run, not a result)")
     ap.add_argument("--matchers", default="fpfh,learned")
     ap.add_argument("--fine", action="store_true",
@@ -434,8 +579,18 @@ def main() -> int:
     ap.add_argument("--parts", default=",".join(PARTS), help=f"--collect: which pairs ({', '.join(PARTS)})")
     args = ap.parse_args()
     matchers = args.matchers.split(",")
+    if args.refresh_free_space:
+        refresh_free_space(Path(args.refresh_free_space[0]), args.refresh_free_space[1], quick=args.quick)
+        return 0
+
+    def read(path: str) -> list[dict]:
+        rows = json.loads(Path(path).read_text())["rows"]
+        return use_reach(rows, args.reach) if args.reach is not None else rows
+
     if args.fit:
-        model = fit(json.loads(Path(args.fit).read_text())["rows"], args.fit)
+        model = fit(read(args.fit), args.fit, args.l2,
+                    tuple(f for f in args.drop.split(",") if f),
+                    {"both": None, "free_space": "free_space", "none": False}[args.final])
         text = json.dumps(model.to_json(), indent=1)
         if args.out:
             Path(args.out).write_text(text + "\n")
@@ -443,9 +598,26 @@ def main() -> int:
         else:
             print(text)
         return 0
+    if args.cv:
+        rows = read(args.cv)
+        rows = hide_free_space(rows) if args.hide_free_space else rows
+        print(f"{args.cv}: 5-fold cross-validation by pair (both matchers pooled)\n")
+        print("| choice | >= 30%: correct called registered | wrong called registered | 10-30%: correct | wrong "
+              "| no-overlap called registered | ECE (per matcher) |\n|---|---|---|---|---|---|---|")
+        lin, log = ("log_free_space",), ("free_space",)  # which form of the free space is left out
+        for label, kw in (("coarse evidence, no free space", dict(drop=FREE_SPACE, final=False)),
+                          ("coarse evidence + free space", dict(drop=lin, final=False)),
+                          ("coarse evidence + log free space", dict(drop=log, final=False)),
+                          ("refined-pose evidence, no free space", dict(drop=FREE_SPACE)),
+                          ("refined-pose evidence + free space", dict(drop=lin)),
+                          ("refined-pose evidence + log free space", dict(drop=log)),
+                          ("refined-pose evidence with free space only", dict(drop=lin, final="free_space"))):
+            print(f"| {label} | " + cross_validate(rows, l2=args.l2, **kw))
+        return 0
     if args.report:
         model = ConfidenceModel.load(args.model or None)
-        print(report(json.loads(Path(args.report).read_text())["rows"], model, args.png))
+        rows = read(args.report)
+        print(report(hide_free_space(rows) if args.hide_free_space else rows, model, args.png))
         return 0
     root = shared_data_dir()
     if root is None:

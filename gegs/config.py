@@ -80,10 +80,16 @@ class EstimatorConfig:
     # benchmarks/success_gate.py chose on its calibration split, recorded in gegs/weights/confidence.json)
     gate: str = _f("confidence", choices=("confidence", "thresholds"),
                    doc="success rule: a calibrated P(pose correct) >= min_confidence, or the fixed thresholds below")
-    min_confidence: float = _f(0.77, range=(0.0, 1.0), doc="success = confidence >= this (after the fine stage when the calibration reads its pose)")
-    fine_min_confidence: float = _f(0.19, range=(0.0, 1.0),
+    min_confidence: float = _f(0.75, range=(0.0, 1.0), doc="success = confidence >= this (after the fine stage when the calibration reads its pose)")
+    fine_min_confidence: float = _f(0.30, range=(0.0, 1.0),
                                     doc="the fine stage refines every pose whose confidence is at least this")
     confidence_model: str = _f("", doc="a calibration file of your own (benchmarks/success_gate.py --fit); '' = shipped")
+    free_space: str = _f("auto", choices=("auto", "camera", "off"),
+                         doc="read the free-space evidence (registration/visibility.py: a pose that puts one scan "
+                             "where the other camera saw empty space is wrong): 'auto' where both clouds carry "
+                             "their viewpoint (RGB-D frames, synthetic scans, pair files that say so); 'camera': "
+                             "also take clouds without one as scans in their cameras' frames (camera at the "
+                             "origin looking along +z); 'off': never")
     # gate 'thresholds' (the earlier rule; it refuses a correct pose at 10-30% overlap by construction)
     min_inliers: int = _f(12, range=(3, 1000), doc="fewer inliers than this -> success false, 'too few inliers'")
     min_inlier_ratio: float = _f(0.05, range=(0.0, 1.0), doc="... or an inlier fraction below this")

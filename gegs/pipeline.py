@@ -50,6 +50,7 @@ from gegs.registration.matching import FPFHMatcher
 from gegs.registration.polish import Polish
 from gegs.registration.superpoints import SuperpointCloud, Superpoints
 from gegs.registration.verify import OverlapVerifier
+from gegs.registration.visibility import FreeSpace
 from gegs.types import Pair
 
 FITNESS_VOXELS = 2.0
@@ -162,6 +163,7 @@ class Coarse:
     T: np.ndarray
     gaussian: GaussianRefinement | None = None
     verify: OverlapVerifier | None = None  # the estimator's overlap judge (the refined pose is read with it too)
+    free_space: FreeSpace | None = None  # the pair's free-space check, where it applies (read again at the refined pose)
 
 
 class Pipeline:
@@ -273,11 +275,12 @@ class Pipeline:
         training-free matcher tries (``matcher_fallback``) and is kept if it passes."""
         e = self.config.estimator
         verify = OverlapVerifier(src.xyz, tgt.xyz, cell=e.verify_cell) if e.verify_cell > 0 else None
+        free = FreeSpace.of(pair, e.free_space)  # on the pair's clouds as given: what the calibration read
         used = self.config.matcher
-        m, est, verdict = self._match(self.matcher, used, src, tgt, verify, run)
+        m, est, verdict = self._match(self.matcher, used, src, tgt, verify, run, free)
         if not verdict.ok and self.fallback is not None:
             run.check()
-            m2, est2, v2 = self._match(self.fallback, "fpfh", src, tgt, verify, run)
+            m2, est2, v2 = self._match(self.fallback, "fpfh", src, tgt, verify, run, free)
             if v2.ok:
                 m, est, used = m2, est2, "fpfh"
                 verdict = dataclasses.replace(
@@ -286,15 +289,16 @@ class Pipeline:
         run.emit(CoarsePose(run_id=run.id, T=est.T, method=est.method, n_inliers=est.n_inliers,
                             inlier_ratio=est.inlier_ratio))
         run.check()
-        return Coarse(src, tgt, m, est, verdict, used, est.T, verify=verify)
+        return Coarse(src, tgt, m, est, verdict, used, est.T, verify=verify, free_space=free)
 
-    def _match(self, matcher, name: str, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run):
+    def _match(self, matcher, name: str, src: SuperpointCloud, tgt: SuperpointCloud, verify, run: _Run,
+               free_space=None):
         """One matcher's correspondences, the estimator's pose on them and the gate's verdict (``name``:
         the matcher's, for its calibration)."""
         m = matcher(src, tgt)
         run.lap("matching")
         est = self.estimator(m, verify)
-        verdict = self.gate(est, m, src, tgt, name)  # a KD-tree query: counted with the estimator
+        verdict = self.gate(est, m, src, tgt, name, free_space)  # KD-tree queries: counted with the estimator
         run.lap("estimator")
         return m, est, verdict
 
@@ -395,7 +399,7 @@ class Pipeline:
         if c.estimate is None or self.gate.model is None:
             return
         v = self.gate.final(result.transform, c.estimate, c.matches, c.src, c.tgt, c.matcher,
-                            self.config.estimator.inlier_threshold, c.verify)
+                            self.config.estimator.inlier_threshold, c.verify, c.free_space)
         result.details["evidence_final"] = v.evidence.to_json()
         if v.confidence is not None:
             result.details["coarse_confidence"] = result.confidence

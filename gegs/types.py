@@ -26,6 +26,10 @@ from gegs.geometry.se3 import apply
 COLOR_RULE = ("integer colors are 0-255; float colors are [0, 1], unless some value is above 1: then the "
               "whole array is read as 0-255 (negative, NaN or > 255 values are refused)")
 """How in-memory colors are scaled (:func:`cloud_from_arrays`); pass ``uint8`` to leave no doubt."""
+CAMERA_FRAME = "each cloud in its own camera frame (x right, y down, z forward)"
+"""``Pair.meta["frame"]`` of a pair whose clouds are single scans in their cameras' frames (RGB-D frames
+back-projected, synthetic scans): :func:`gegs.data.pairs.load_pair` gives both clouds the identity
+``sensor``."""
 _COLOR_TOL = 1e-6  # a float overshoot of [0, 1] this small is arithmetic noise, not 0-255 colors
 
 
@@ -38,17 +42,26 @@ class PointCloud:
         rgb: (N, 3) float32 colors in [0, 1], or None when the file had no color.
         name: where it came from (file name or label), used in messages.
         warnings: non-fatal problems met while reading (dropped NaN points, missing color, ...).
+        sensor: (4, 4) float64 pose of the camera that took this scan, in the cloud's frame (camera x
+            right, y down, z forward: OpenCV), or None when unknown (a fused map, a file that does not
+            say). An RGB-D frame back-projected in its own camera frame has the identity
+            (:data:`CAMERA_FRAME`). Only the free-space check reads it
+            (:mod:`gegs.registration.visibility`): a scan also says the space in front of its surfaces
+            is empty.
     """
 
     xyz: np.ndarray
     rgb: np.ndarray | None = None
     name: str = ""
     warnings: list[str] = field(default_factory=list)
+    sensor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.xyz = np.ascontiguousarray(self.xyz, dtype=np.float32)
         if self.rgb is not None:
             self.rgb = np.ascontiguousarray(self.rgb, dtype=np.float32)
+        if self.sensor is not None:
+            self.sensor = np.asarray(self.sensor, dtype=np.float64).reshape(4, 4)
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -67,7 +80,8 @@ class PointCloud:
         """A copy with ``T`` (4x4) applied to the positions."""
         T = np.asarray(T, dtype=np.float64)
         xyz = apply(T, self.xyz.astype(np.float64)).astype(np.float32)
-        return PointCloud(xyz, None if self.rgb is None else self.rgb.copy(), self.name, list(self.warnings))
+        return PointCloud(xyz, None if self.rgb is None else self.rgb.copy(), self.name, list(self.warnings),
+                          None if self.sensor is None else T @ self.sensor)
 
     @classmethod
     def from_open3d(cls, pc: Any, *, name: str = "") -> PointCloud:

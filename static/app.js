@@ -344,7 +344,10 @@ function evidenceText(e) {
   const pc = (v) => `${Math.round(100 * v)}%`;
   return [`${e.n_inliers} inliers (${(100 * e.inlier_ratio).toFixed(1)}%) in ${e.patches} patch pairs, spread ${Number(e.spread).toFixed(2)} m`,
     `surface: ${pc(e.overlap)} on the target, ${pc(e.near1)} within 1 and ${pc(e.near3)} within 3 point spacings (${(100 * e.spacing).toFixed(1)} cm)`,
-    `next-best other pose ${pc(e.runner_up)} of this one`, `mean match score ${Number(e.score).toFixed(2)}`].join("; ");
+    `next-best other pose ${pc(e.runner_up)} of this one`, `mean match score ${Number(e.score).toFixed(2)}`,
+    // null: the clouds carry no viewpoint (gegs/registration/visibility.py)
+    e.free_space == null ? "free space: not checked (no camera viewpoint)"
+      : `free space: ${pc(e.free_space)} of a scan where the other camera saw through`].join("; ");
 }
 function renderMetrics(r) {
   state.finished = true; drawLoss();

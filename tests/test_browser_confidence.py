@@ -58,6 +58,8 @@ def test_a_correct_low_overlap_pair_shows_registered_with_its_confidence(browser
     ev = res["details"]["evidence"]
     assert f"{ev['n_inliers']} inliers" in card and f"in {ev['patches']} patch pairs" in card
     assert "within 1 and" in card and "next-best other pose" in card
+    # the uploaded pair file says its clouds are camera-frame scans: the free space was read and is shown
+    assert ev["free_space"] is not None and f"free space: {round(100 * ev['free_space'])}% of a scan" in card
     evf = res["details"]["evidence_final"]  # the fine stage ran: its pose's evidence is shown beside
     assert "evidence (refined pose)" in card and f"{evf['n_inliers']} inliers" in card
     assert f"registered {conf:.2f}: {res['reason']}" in card

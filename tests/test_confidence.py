@@ -124,7 +124,7 @@ def test_the_pipeline_s_confidence_is_the_model_on_its_evidence_and_decides_succ
     cfg = RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher": "fpfh"})
     res = Pipeline(cfg).run(pair)  # fine stage off: the coarse pose's confidence
     model = ConfidenceModel.load()
-    p, _, _ = model(Evidence(**res.details["evidence"]), "fpfh")
+    p, _, _ = model(Evidence.from_json(res.details["evidence"]), "fpfh")
     assert res.confidence == pytest.approx(p)
     assert res.success == (p >= cfg.estimator.min_confidence) and res.outcome == "registered" and p > 0.9
     # nothing trusted, nothing ruled out: "uncertain", and the fine stage still refines the pose
@@ -215,17 +215,21 @@ def test_the_refined_pose_is_judged_by_its_own_model_when_the_calibration_has_on
 
     pair = _demo()
     res = Pipeline(RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"iterations": [2, 2, 2]}})).run(pair)
-    ev0, ev1 = Evidence(**res.details["evidence"]), Evidence(**res.details["evidence_final"])
+    ev0, ev1 = Evidence.from_json(res.details["evidence"]), Evidence.from_json(res.details["evidence_final"])
     assert ev1.near1 >= ev0.near1 and ev1.n_inliers > 50  # refined, the source sits at least as tightly
     shipped = ConfidenceModel.load()
-    if shipped.final_models:  # it reads the refined pose: the result's confidence is that model's
+    if shipped.family(ev1, final=True) is not None:  # it reads the refined pose: the confidence is that model's
         assert res.confidence == pytest.approx(shipped(ev1, "fpfh", final=True)[0]) and "coarse_confidence" in res.details
     else:  # the coarse pose's confidence stands
         assert res.confidence == pytest.approx(shipped(ev0, "fpfh")[0]) and "coarse_confidence" not in res.details
     data = shipped.to_json()
-    refuse = {m: {**v, "coef": [0.0] * len(v["coef"]), "intercept": -20.0} for m, v in data["models"].items()}
-    path = tmp_path / "final.json"
-    path.write_text(json.dumps({**data, "final_models": refuse}))
+    def refusing(family):
+        return {m: {**v, "coef": [0.0] * len(v["coef"]), "intercept": -20.0} for m, v in data[family].items()}
+
+    path = tmp_path / "final.json"  # both refined-pose families refuse (the demo's clouds carry their viewpoint)
+    path.write_text(json.dumps({**data, "final_models": refusing("models"),
+                                "free_space_final_models": refusing(next(f for f in ("free_space_models", "models")
+                                                                         if f in data))}))
     r2 = Pipeline(RegistrationConfig.from_dict({"matcher": "fpfh", "fine": {"iterations": [2, 2, 2]},
                                                 "estimator": {"confidence_model": str(path)}})).run(pair)
     assert r2.details["coarse_confidence"] > 0.9 and r2.confidence < 1e-6

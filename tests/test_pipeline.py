@@ -172,7 +172,10 @@ def test_thin_learned_evidence_falls_back_to_the_training_free_matcher():
     res = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "model": sink, "estimator": old})
                    ).run(pair)
     assert res.success and res.details["matcher"] == "fpfh"
-    assert "the learned one: inliers from too few places" in res.reason
+    # why the learned pose was refused (from too few places, or too few inliers: seen on a 2-core AMD EPYC
+    # without AVX-512, at the same commit) depends on float details that differ between machines; that it
+    # was refused, and said so, does not
+    assert "the learned one: " in res.reason and "the clouds may not overlap" in res.reason
     assert metrics.rre(res.transform, pair.T_gt) < 5 and metrics.rte(res.transform, pair.T_gt) < 0.1
     alone = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}, "matcher_fallback": False,
                                                    "model": sink, "estimator": old})).run(pair)

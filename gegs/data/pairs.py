@@ -43,7 +43,7 @@ from gegs.io import (
     max_points_limit,
     read_npy_header,
 )
-from gegs.types import Pair, PointCloud, unit_colors
+from gegs.types import CAMERA_FRAME, Pair, PointCloud, unit_colors
 
 REQUIRED_KEYS = ("src_xyz", "tgt_xyz")
 """Keys a pair file must have; ``src_rgb``/``tgt_rgb``, ``T_gt`` and ``meta`` are optional on read."""
@@ -253,9 +253,24 @@ def load_pair(path: str | Path, *, max_points: int | None = None) -> Pair:
                                       rgb_field=f"{side}_rgb", name=f"{path.stem}:{side}")
         if not has_rgb:
             cloud.rgb = None
+        cloud.sensor = _sensor(meta, side, src)
         clouds[side] = cloud
     T = validate_transform(arrays["T_gt"], src) if "T_gt" in arrays else None
     return Pair(clouds["src"], clouds["tgt"], T, meta, name=path.stem)
+
+
+def _sensor(meta: dict[str, Any], side: str, source: str) -> np.ndarray | None:
+    """The cloud's ``sensor`` (:class:`~gegs.types.PointCloud`) from the pair's meta: the identity when
+    ``meta["frame"]`` says the clouds are scans in their cameras' frames (:data:`~gegs.types.CAMERA_FRAME`),
+    ``meta["sensors"][side]`` (a rigid 4x4) where :func:`save_pair` wrote one, else None (unknown)."""
+    given = (meta.get("sensors") or {}).get(side) if isinstance(meta.get("sensors"), dict) else None
+    if given is not None:
+        try:
+            return validate_transform(np.asarray(given, dtype=np.float64), source, field=f"meta.sensors.{side}")
+        except (TypeError, ValueError):
+            raise InputError(source, "a sensor pose is not a 4x4 of numbers", field=f"meta.sensors.{side}",
+                             expected="a rigid 4x4", got=clip_token(repr(given), 80)) from None
+    return np.eye(4) if meta.get("frame") == CAMERA_FRAME else None
 
 
 def _json_default(o: Any) -> Any:
@@ -300,6 +315,11 @@ def save_pair(path: str | Path, pair: Pair) -> Path:
         arrays["T_gt"] = validate_transform(pair.T_gt, label)
     meta = dict(pair.meta)
     meta["has_rgb"] = bool(pair.src.rgb is not None and pair.tgt.rgb is not None)
+    sensors = {side: c.sensor for side, c in (("src", pair.src), ("tgt", pair.tgt)) if c.sensor is not None}
+    if len(sensors) == 2 and all(np.allclose(S, np.eye(4)) for S in sensors.values()):
+        meta["frame"] = CAMERA_FRAME  # load_pair gives both the identity back
+    elif sensors:
+        meta["sensors"] = {side: np.asarray(S).tolist() for side, S in sensors.items()}
     try:
         arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
     except (TypeError, ValueError) as err:

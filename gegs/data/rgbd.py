@@ -44,7 +44,7 @@ import numpy as np
 from gegs.errors import InputError, clip_token, exception_line
 from gegs.geometry.neighbors import overlap_bin, overlap_ratio, voxel_downsample
 from gegs.geometry.se3 import RIGID_EXPECTED, rigid_problem
-from gegs.types import Pair, PointCloud
+from gegs.types import CAMERA_FRAME, Pair, PointCloud
 
 DEPTH_MIN = 0.1
 """Depth pixels at or below this (metres) are invalid (the recipe's ``0.1 m < z``)."""
@@ -57,9 +57,6 @@ SEVEN_SCENES = "7scenes"
 ICL_NOISY = "icl_nuim_noisy"
 ICL_CLEAN_MICRO = "icl_nuim_clean_micro"
 LAYOUTS = (SEVEN_SCENES, ICL_NOISY, ICL_CLEAN_MICRO)
-
-CAMERA_FRAME = "each cloud in its own camera frame (x right, y down, z forward)"
-
 
 class Intrinsics(NamedTuple):
     """Pinhole intrinsics in pixels (used for both color and depth)."""
@@ -412,7 +409,7 @@ def frame_cloud(seq: RGBDSequence, i: int, voxel: float | None = VOXEL, depth_ma
                          expected=f"depth in ({DEPTH_MIN}, {depth_max}) m", got="0 points")
     if voxel:
         xyz, rgb = voxel_downsample(xyz, rgb, voxel)
-    return PointCloud(xyz, rgb, name=f"{seq.name}/frame-{int(i):06d}")
+    return PointCloud(xyz, rgb, name=f"{seq.name}/frame-{int(i):06d}", sensor=np.eye(4))
 
 
 def make_pair(seq: RGBDSequence, src_frame: int, tgt_frame: int, voxel: float | None = VOXEL,
@@ -437,7 +434,7 @@ def make_pair(seq: RGBDSequence, src_frame: int, tgt_frame: int, voxel: float | 
         full[side] = xyz
         if voxel:
             xyz, rgb = voxel_downsample(xyz, rgb, voxel)
-        clouds[side] = PointCloud(xyz, rgb, name=f"{seq.name}/frame-{f:06d}")
+        clouds[side] = PointCloud(xyz, rgb, name=f"{seq.name}/frame-{f:06d}", sensor=np.eye(4))
     meta: dict[str, Any] = {
         "voxel_size": voxel,
         "depth_max_m": depth_max,

@@ -18,16 +18,19 @@ calibration split (pairs with and without overlap, every overlap bin) and shippe
 - the colors where the clouds touch (RMS difference after removing the mean offset, so an exposure change
   costs nothing): two unrelated rooms, or a kitchen laid on another part of itself, touch with the wrong
   colors.
+- the free space (:mod:`gegs.registration.visibility`): the fraction of one scan the pose puts in space
+  the other camera saw through, where both clouds carry their viewpoint (RGB-D frames, synthetic scans;
+  NaN for a fused map or a plain cloud file, which the models without it then judge).
 
 After the fine stage the same evidence is read again at the refined pose (:func:`gather_at`: the coarse
-correspondences that agree with it, the surface and colors under it) and, where the calibration has a
-model for it (``final_models``), that is the result's confidence: a correct but rough coarse pose (5-25 cm
-off at 10-30% overlap) sits loosely on the target, and refined it sits tightly; a wrong one stays loose.
+correspondences that agree with it, the surface and colors under it, the free space) and, where the
+calibration has a model for it (:meth:`ConfidenceModel.family`; the shipped one: where the free space is
+known), that is the result's confidence: a correct but rough coarse pose (5-25 cm off at 10-30% overlap)
+sits loosely on the target, and refined it sits tightly; a wrong one stays loose.
 
 Low overlap alone is never a reason to refuse here: the old threshold gate asked for 30% of the source
 on the target, which a correct pose at 10-30% overlap cannot give by definition (``estimator.gate =
-'thresholds'`` keeps it as the alternative). Not yet used: visibility / free-space consistency (needs
-each scan's viewpoint, which a cloud file does not carry).
+'thresholds'`` keeps it as the alternative).
 """
 
 from __future__ import annotations
@@ -61,17 +64,33 @@ class Evidence:
     score: float  # the matcher's mean score on the inlier correspondences
     color: float  # RMS color difference (0-1 scale, the mean offset removed) of source points within one spacing
     spacing: float  # m: the target's point spacing, the unit of the surface radii (:func:`spacing`)
+    free_space: float = float("nan")  # fraction of one scan in space the other camera saw through; NaN: not known
 
     def features(self) -> dict[str, float]:
-        """The model's inputs (scale-free where a length enters: spread in point spacings)."""
+        """The model's inputs (scale-free where a length enters: spread in point spacings). ``free_space``
+        is NaN where it is not known: the calibration then reads its model without it
+        (:class:`ConfidenceModel`)."""
         return {"log_inliers": float(np.log1p(self.n_inliers)), "inlier_ratio": self.inlier_ratio,
                 "log_patches": float(np.log1p(self.patches)), "log_spread": float(np.log1p(self.spread / self.spacing)),
                 "overlap": self.overlap, "near1": self.near1, "near3": self.near3,
                 "tight": self.near1 / self.near3 if self.near3 > 0 else 0.0, "runner_up": self.runner_up,
-                "score": self.score, "color": self.color}
+                "score": self.score, "color": self.color,
+                "free_space": float(self.free_space),
+                # a correct pose leaves a few percent (depth noise, moving things), a wrong one tens: the log
+                # spreads the low end, where the raw fraction crowds correct poses together
+                "log_free_space": float(np.log(self.free_space + 0.01))}
 
     def to_json(self) -> dict:
-        return {k: (float(v) if isinstance(v, float | np.floating) else int(v)) for k, v in asdict(self).items()}
+        """JSON-safe: NaN (free space not known) becomes null; :meth:`from_json` reads it back."""
+        out = {}
+        for k, v in asdict(self).items():
+            v = float(v) if isinstance(v, float | np.floating) else int(v)
+            out[k] = None if isinstance(v, float) and not np.isfinite(v) else v
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict) -> Evidence:
+        return cls(**{k: (float("nan") if v is None else v) for k, v in d.items()})
 
 
 def spacing(tree: cKDTree, voxel: float) -> float:
@@ -85,11 +104,12 @@ def spacing(tree: cKDTree, voxel: float) -> float:
 
 
 def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray, voxel: float,
-           src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None) -> Evidence:
+           src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None, free_space=None) -> Evidence:
     """The :class:`Evidence` of ``est`` (an :class:`~gegs.registration.estimators.Estimate`) on
     ``matches``; ``src_xyz`` (N, 3) / ``tgt_xyz`` (M, 3): the clouds the matches index (own frames), with
     their colors (N, 3) / (M, 3) in [0, 1] when known; ``voxel``: the grid they were subsampled on (the
-    surface radii are 1 and 3 point spacings)."""
+    surface radii are 1 and 3 point spacings); ``free_space``: a
+    :class:`~gegs.registration.visibility.FreeSpace` of the pair (None: not known)."""
     inl = np.asarray(est.inliers, dtype=bool)
     P = np.asarray(matches.src_xyz, dtype=np.float64)[inl] if len(inl) else np.zeros((0, 3))
     spread = 0.0
@@ -111,13 +131,15 @@ def gather(est, matches, patches: int, src_xyz: np.ndarray, tgt_xyz: np.ndarray,
         # an exposure or white-balance change is a shift of the mean: removed, what is left is disagreement
         dc = np.asarray(src_rgb, np.float64)[pick[near]] - np.asarray(tgt_rgb, np.float64)[j[near]]
         color = float(np.sqrt(np.mean(np.sum((dc - dc.mean(0)) ** 2, axis=1))))
+    fs = float(free_space(est.T)) if free_space is not None else float("nan")
     return Evidence(int(est.n_inliers), float(est.inlier_ratio), int(patches), spread,
                     float(est.overlap or 0.0), float(np.mean(near)), float(np.mean(d <= 3 * r)),
-                    float(est.runner_up or 0.0), score, color, r)
+                    float(est.runner_up or 0.0), score, color, r, fs)
 
 
 def gather_at(T: np.ndarray, est, matches, src_xyz: np.ndarray, tgt_xyz: np.ndarray, voxel: float, tau: float,
-              src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None, verify=None) -> Evidence:
+              src_rgb: np.ndarray | None = None, tgt_rgb: np.ndarray | None = None, verify=None,
+              free_space=None) -> Evidence:
     """The :class:`Evidence` of pose ``T`` (the fine stage's) on the coarse stage's ``matches``: its
     inliers are the correspondences within ``tau`` (the estimator's inlier distance) under ``T``; the
     surface, colors and (with ``verify``, an :class:`~gegs.registration.verify.OverlapVerifier`) the
@@ -131,7 +153,8 @@ def gather_at(T: np.ndarray, est, matches, src_xyz: np.ndarray, tgt_xyz: np.ndar
     overlap = float(verify(T)) if verify is not None else est.overlap
     at = replace(est, T=np.asarray(T, np.float64), inliers=inl, n_inliers=int(inl.sum()),
                  inlier_ratio=float(inl.mean()) if len(inl) else 0.0, overlap=overlap)
-    return gather(at, matches, inlier_patches(matches.group, inl), src_xyz, tgt_xyz, voxel, src_rgb, tgt_rgb)
+    return gather(at, matches, inlier_patches(matches.group, inl), src_xyz, tgt_xyz, voxel, src_rgb, tgt_rgb,
+                  free_space)
 
 
 def _phrase(name: str, e: Evidence, pro: bool) -> str:
@@ -141,6 +164,9 @@ def _phrase(name: str, e: Evidence, pro: bool) -> str:
             return "no other pose comes close"
         return (f"the next-best different pose scores only {e.runner_up:.0%} of this one" if pro
                 else f"another pose scores {e.runner_up:.0%} of this one (an ambiguity)")
+    if name in _FREE_SPACE:
+        return (f"only {e.free_space:.0%} of either scan lies in space the other camera saw through" if pro
+                else f"{e.free_space:.0%} of one scan lies in space the other camera saw through")
     if name == "color":
         return (f"the colors agree where the clouds touch ({e.color:.2f} RMS, 0-1 scale)" if pro
                 else f"the colors where the clouds touch differ by {e.color:.2f} RMS (0-1 scale)")
@@ -203,23 +229,37 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, features: list[str], l2: float = 
 
 class ConfidenceModel:
     """The shipped (or a user's) calibration: one :class:`Logistic` per matcher (a matcher without its own
-    model uses ``default``'s) and the thresholds the calibration chose (see ``provenance``)."""
+    model uses ``default``'s) and the thresholds the calibration chose (see ``provenance``).
+
+    Up to four families, each ``{matcher: Logistic}``: ``models`` (the coarse pose's evidence without the
+    free space: clouds that do not carry their viewpoint), ``free_space_models`` (with it: scans that do),
+    and the same two read at the fine stage's pose (``final_models``, ``free_space_final_models``) where
+    the calibration has them. A result is judged by the most informed family its evidence allows; one
+    threshold serves all (the calibration chooses it over every family's verdicts)."""
+
+    FAMILIES = ("models", "free_space_models", "final_models", "free_space_final_models")
 
     def __init__(self, data: dict, source: str = "") -> None:
         try:
-            self.models = {k: Logistic(**v) for k, v in data["models"].items()}
-            # the same evidence read at the fine stage's pose (gather_at), where the calibration has them
-            self.final_models = {k: Logistic(**v) for k, v in data.get("final_models", {}).items()}
+            fam = {f: {k: Logistic(**v) for k, v in data.get(f, {}).items()} for f in self.FAMILIES}
+            self.models, self.free_space_models = fam["models"], fam["free_space_models"]
+            self.final_models, self.free_space_final_models = fam["final_models"], fam["free_space_final_models"]
+            if not self.models:
+                raise KeyError("models")
             self.default = data.get("default", next(iter(self.models)))
             self.threshold = float(data["threshold"])
             self.rule_out = float(data["rule_out"])
             self.provenance = data.get("provenance", {})
-            for m in (*self.models.values(), *self.final_models.values()):
-                if not (len(m.features) == len(m.mean) == len(m.scale) == len(m.coef)):
-                    raise ValueError("features, mean, scale and coef differ in length")
-                bad = [f for f in m.features if f not in _FEATURES]
-                if bad:
-                    raise ValueError(f"unknown feature {bad[0]!r} (expected one of {', '.join(_FEATURES)})")
+            for f in self.FAMILIES:
+                for m in fam[f].values():
+                    if not (len(m.features) == len(m.mean) == len(m.scale) == len(m.coef)):
+                        raise ValueError("features, mean, scale and coef differ in length")
+                    bad = [x for x in m.features if x not in _FEATURES]
+                    if bad:
+                        raise ValueError(f"unknown feature {bad[0]!r} (expected one of {', '.join(_FEATURES)})")
+                    reads = [x for x in m.features if x in _FREE_SPACE]
+                    if reads and not f.startswith("free_space"):
+                        raise ValueError(f"{f}: reads {reads[0]}, which only the free_space_* families may")
         except (KeyError, TypeError, ValueError, StopIteration) as e:
             raise ConfigError(f"confidence model {source or '(given)'}: {e}") from None
 
@@ -235,19 +275,40 @@ class ConfidenceModel:
     def to_json(self) -> dict:
         out = {"models": {k: asdict(v) for k, v in self.models.items()}, "default": self.default,
                "threshold": self.threshold, "rule_out": self.rule_out, "provenance": self.provenance}
-        if self.final_models:
-            out["final_models"] = {k: asdict(v) for k, v in self.final_models.items()}
+        for f in self.FAMILIES[1:]:
+            if getattr(self, f):
+                out[f] = {k: asdict(v) for k, v in getattr(self, f).items()}
         return out
+
+    def family(self, e: Evidence, final: bool = False) -> dict[str, Logistic] | None:
+        """The models that judge ``e``: the most informed family the calibration has for it. At the fine
+        stage's pose (``final``): ``free_space_final_models`` where ``e`` has the free space, else
+        ``final_models``; None where neither applies (the coarse verdict then stands). At the coarse pose:
+        ``free_space_models`` where ``e`` has it, else ``models``."""
+        known = bool(np.isfinite(e.free_space))
+        if final:
+            if known and self.free_space_final_models:
+                return self.free_space_final_models
+            return self.final_models or None
+        return self.free_space_models if known and self.free_space_models else self.models
+
+    @property
+    def reads_the_fine_pose(self) -> bool:
+        """Some family judges the evidence at the fine stage's pose."""
+        return bool(self.final_models or self.free_space_final_models)
 
     def __call__(self, e: Evidence, matcher: str, final: bool = False) -> tuple[float, str, str]:
         """(confidence, the strongest evidence for, the strongest against), each in words. ``final``: the
         evidence was read at the fine stage's pose (its model; the coarse one when there is none)."""
-        models = self.final_models if final and self.final_models else self.models
+        models = self.family(e, final)
+        if models is None:
+            raise ValueError("no model of the refined pose's evidence applies (check family() first)")
         m = models.get(matcher, models.get(self.default) or next(iter(models.values())))
         x = e.features()
         t = m.terms(x)
-        return (m(x), _phrase(m.features[int(np.argmax(t))], e, True),
-                _phrase(m.features[int(np.argmin(t))], e, False))
+        return m(x), _phrase(m.features[int(np.argmax(t))], e, True), _phrase(m.features[int(np.argmin(t))], e, False)
 
 
+_FREE_SPACE = ("free_space", "log_free_space")
 _FEATURES = tuple(Evidence(0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0).features())
+

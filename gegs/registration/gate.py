@@ -66,11 +66,12 @@ class SuccessGate:
         self.cfg, self.voxel = cfg, float(voxel)
         self.model = ConfidenceModel.load(cfg.confidence_model or None) if cfg.gate == "confidence" else None
 
-    def __call__(self, est, matches, src, tgt, matcher: str) -> Verdict:
+    def __call__(self, est, matches, src, tgt, matcher: str, free_space=None) -> Verdict:
+        """``free_space``: the pair's :class:`~gegs.registration.visibility.FreeSpace` (None: not known)."""
         patches = inlier_patches(matches.group, est.inliers)
         col = src.has_color and tgt.has_color
         ev = gather(est, matches, patches, src.xyz, tgt.xyz, self.voxel, src.rgb if col else None,
-                    tgt.rgb if col else None)  # ~10 ms; the calibration reads it under either rule
+                    tgt.rgb if col else None, free_space)  # ~10 ms; the calibration reads it under either rule
         if self.model is None:
             return dataclasses.replace(self.thresholds(est, patches), evidence=ev)
         e = self.cfg
@@ -88,9 +89,10 @@ class SuccessGate:
     @property
     def reads_the_fine_pose(self) -> bool:
         """The calibration has a model for the evidence at the fine stage's pose (:meth:`final`)."""
-        return self.model is not None and bool(self.model.final_models)
+        return self.model is not None and self.model.reads_the_fine_pose
 
-    def final(self, T: np.ndarray, est, matches, src, tgt, matcher: str, tau: float, verify=None) -> Verdict:
+    def final(self, T: np.ndarray, est, matches, src, tgt, matcher: str, tau: float, verify=None,
+              free_space=None) -> Verdict:
         """The verdict on the fine stage's pose ``T``: the same evidence read there
         (:func:`~gegs.registration.confidence.gather_at`), through the calibration's model for it
         (:attr:`reads_the_fine_pose`; else ``confidence`` is None and the coarse verdict stands: the
@@ -99,8 +101,8 @@ class SuccessGate:
 
         col = src.has_color and tgt.has_color
         ev = gather_at(T, est, matches, src.xyz, tgt.xyz, self.voxel, tau, src.rgb if col else None,
-                       tgt.rgb if col else None, verify)
-        if not self.reads_the_fine_pose:
+                       tgt.rgb if col else None, verify, free_space)
+        if not self.reads_the_fine_pose or self.model.family(ev, final=True) is None:
             return Verdict(False, "", ev.patches, None, None, ev)
         p, pro, con = self.model(ev, matcher, final=True)
         e = self.cfg

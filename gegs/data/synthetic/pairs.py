@@ -30,7 +30,7 @@ from gegs.data.synthetic.textures import fbm
 from gegs.errors import ConfigError
 from gegs.geometry.neighbors import OVERLAP_RADIUS, OVERLAP_VOXEL, overlap_bin, voxel_downsample
 from gegs.geometry.se3 import invert
-from gegs.types import Pair, PointCloud
+from gegs.types import CAMERA_FRAME, Pair, PointCloud
 
 
 class _OverlapRef:
@@ -183,6 +183,7 @@ def make_pair(config: SynthConfig | None = None, **overrides: Any) -> Pair:
         "voxel_size": float(config.voxel),
         "gt_kind": "exact (synthetic)",
         "has_rgb": True,
+        "frame": CAMERA_FRAME,
         "cam_to_world_src": P1.tolist(),
         "cam_to_world_tgt": P2.tolist(),
         "exposure_gain": (gains if config.exposure_strength > 0 else np.ones(3)).tolist(),

@@ -111,4 +111,4 @@ def scan(
     xyz_d, rgb_d = voxel_downsample(xyz, rgb, config.voxel)
     if rgb_d is not None:
         rgb_d = np.clip(rgb_d, 0.0, 1.0)
-    return PointCloud(xyz_d, rgb_d, name)
+    return PointCloud(xyz_d, rgb_d, name, sensor=np.eye(4))  # camera frame: the camera at the origin
