@@ -151,6 +151,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         "matcher": args.matcher or None, "coarse": args.coarse, "device": args.device,
         "model": {"weights": args.weights or None},
         "gaussian_registration": {"enabled": False if args.no_gaussian else None},
+        "estimator": {"free_space": "camera" if args.camera_frame else None},
         "fine": {"enabled": False if args.no_fine else None, "photometric": "on" if args.photo else None,
                  "record_renders": True if args.rrd else None}})
     init = read_transform(args.init) if args.init else None
@@ -358,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-gaussian", action="store_true", help="ablation: skip Gaussian superpoint registration")
     s.add_argument("--no-fine", action="store_true", help="coarse stage only")
     s.add_argument("--photo", action="store_true", help="always use the photometric term (eq. 10) in the fine stage (default: when geometry is degenerate)")
+    s.add_argument("--camera-frame", action="store_true",
+                   help="SRC and TGT are depth scans in their cameras' frames (camera at the origin, +z forward): "
+                        "the confidence also reads the free space each camera saw (RGB-D pair files say so "
+                        "themselves)")
     s.add_argument("--init", metavar="FILE", help="4x4 start pose (text); with --coarse none the fine stage starts there")
     s.add_argument("--config", metavar="JSON", help="config overrides as a JSON file (see gegs.config)")
     s.add_argument("--device", default=None, help="torch device (cpu, cuda, cuda:1, ...; default: the config's, cpu)")

@@ -66,6 +66,11 @@ def test_register_two_clouds_and_json(shared_data, tmp_path):
     assert r["timings"]["total"] > 0
     np.testing.assert_allclose(np.array(r["transform"]), T_printed, atol=1e-8)
     assert r["metrics"]["rre_deg"] < 5 and r["metrics"]["success"]
+    assert r["details"]["evidence"]["free_space"] is None  # two plain files: no viewpoint, not checked
+    told = tmp_path / "told.json"  # the user says they are depth scans in their cameras' frames (they are)
+    p = run("register", src, tgt, "--camera-frame", "--no-fine", "--json", told)
+    assert p.returncode == 0, p.stderr
+    assert 0 <= json.loads(told.read_text())["details"]["evidence"]["free_space"] < 0.05
 
 
 def test_register_coarse_none_needs_init_and_uses_it(shared_data, tmp_path):
