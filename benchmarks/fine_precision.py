@@ -16,7 +16,9 @@ method starts from the same pose, so a difference per pair is the method's alone
 Reported per group and start: median RTE (mm) and RRE (deg) of each method, and paired differences with a
 bootstrap 95% interval on the median (2,000 resamples of the pairs): photometric on minus off, and the
 default's RTE over colored ICP's and over GICP's (a ratio per pair). "Helps" means the interval excludes
-zero (one, for ratios). Fine-stage and colored-ICP seconds (median) beside.
+zero (one, for ratios). Most pairs tie to the micrometre (both end at the same colored-ICP polish), so the
+median can hide a term that matters on a few pairs: the count of pairs where it wins / loses by more than
+0.5 mm and a sign test on them are printed beside. Fine-stage and colored-ICP seconds (median) beside.
 
     python benchmarks/fine_precision.py [--seeds 20] [--overlaps 0.3,0.5,0.7] [--json out/fine_precision.json]
     python benchmarks/fine_precision.py --table out/fine_precision.json     # the tables again, no runs
@@ -118,6 +120,17 @@ def median_ci(x: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[float, float
     return float(np.median(x)), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
 
+def sign_test(k: int, j: int) -> float:
+    """Two-sided sign test: P(a split at least this uneven | each pair equally likely to go either way)."""
+    from math import comb
+
+    n = k + j
+    if n == 0:
+        return 1.0
+    tail = sum(comb(n, i) for i in range(0, min(k, j) + 1)) / 2**n
+    return float(min(1.0, 2 * tail))
+
+
 def verdict(m: float, lo: float, hi: float, null: float) -> str:
     return "helps" if hi < null else "hurts" if lo > null else "no difference shown"
 
@@ -141,6 +154,9 @@ def tables(rows: list[dict]) -> str:
             m_, lo, hi = median_ci(d)
             out.append(f"| RTE photo on - off (mm) | {m_:+.3f} [{lo:+.3f}, {hi:+.3f}] | rendering "
                        f"{verdict(m_, lo, hi, 0.0)} |")
+            better, worse = int((d < -0.5).sum()), int((d > 0.5).sum())
+            out.append(f"| pairs where on beats off by > 0.5 mm / loses by > 0.5 mm | {better} / {worse} | sign test "
+                       f"p = {sign_test(better, worse):.3f} |")
             for base in ("cicp", "gicp"):
                 ratio = np.array([r["default"][1] / max(r[base][1], 1e-6) for r in rs])
                 m_, lo, hi = median_ci(ratio)
