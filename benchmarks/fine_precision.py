@@ -8,8 +8,10 @@ method starts from the same pose, so a difference per pair is the method's alone
   white-balance changes of its defaults; evaluation seeds >= 9000) at overlaps 0.3 / 0.5 / 0.7, and the
   ICL-NUIM frames with the dataset's ground truth (``icl_nuim_livingroom1/sample5_noisy``, frames 0-4,
   every pair: noisy depth; and the clean 0 -> 4 pair);
-- starts: the real coarse stage (GeGS's defaults, fine stage off) and a fixed perturbation of the truth
-  (``--perturb``, default 2 deg and 5 cm, one seeded direction per pair);
+- starts: the real coarse stage (GeGS's defaults; the fine variants then run the whole pipeline, so the
+  fine stage's keep-the-matches guard acts as for a user) and a fixed perturbation of the truth
+  (``--perturb-deg`` / ``--perturb-cm``, default 2 deg and 5 cm, one seeded direction per pair; the fine
+  stage alone, as with ``--init``);
 - methods from each start: the fine stage with the photometric term off, on, and as the default decides
   ('auto'), Open3D multi-scale colored ICP, and GICP (small_gicp where installed, else Open3D's).
 
@@ -47,12 +49,12 @@ from gegs.pipeline import Pipeline
 METHODS = ("photo off", "photo on", "default", "cicp", "gicp")
 
 
-def pairs(root: Path | None, seeds: int, overlaps: list[float]):
-    """(group, pair) with exact ground truth."""
+def pairs(root: Path | None, seeds: int, overlaps: list[float], first_seed: int = 9000):
+    """(group, pair) with exact ground truth (``first_seed`` < 9000: the selection seeds, synthetic only)."""
     from gegs.data.synthetic import make_pair
     from gegs.errors import ConfigError
 
-    if root is not None:
+    if root is not None and first_seed >= 9000:
         sys.path.insert(0, str(Path(__file__).parent))
         from learned_vs_fpfh import rgbd_pairs
 
@@ -60,7 +62,7 @@ def pairs(root: Path | None, seeds: int, overlaps: list[float]):
         clean = root / "pairs" / "icl_lr1_f0000_f0004_clean.npz"
         if clean.is_file():
             yield "ICL-NUIM clean", load_pair(clean)
-    for s in range(9000, 9000 + seeds):
+    for s in range(first_seed, first_seed + seeds):
         for ov in overlaps:
             try:
                 yield "synthetic", make_pair(overlap=ov, seed=s)
@@ -85,21 +87,32 @@ def run(args) -> list[dict]:
     tune_allocator()
     root = shared_data_dir()
     fine = {"photo off": {"photometric": "off"}, "photo on": {"photometric": "on"}, "default": {}}
-    pipes = {k: Pipeline(RegistrationConfig.from_dict({"coarse": "none", "fine": v})) for k, v in fine.items()}
+    # from a given pose: the fine stage alone (a user's --init); from the coarse stage: the whole pipeline,
+    # so the fine stage's guard (keep the coarse pose when refinement slides off the matches) acts as it
+    # does for a user; its coarse stage is deterministic, so every variant starts from the same pose
+    given = {k: Pipeline(RegistrationConfig.from_dict({"coarse": "none", "fine": v})) for k, v in fine.items()}
+    whole = {k: Pipeline(RegistrationConfig.from_dict({"fine": v})) for k, v in fine.items()}
     coarse = Pipeline(RegistrationConfig.from_dict({"fine": {"enabled": False}}))
     rows = []
     t_all = time.perf_counter()
-    for group, pair in pairs(root, args.seeds, [float(x) for x in args.overlaps.split(",")]):
+    for group, pair in pairs(root, args.seeds, [float(x) for x in args.overlaps.split(",")], args.first_seed):
         T_gt = pair.T_gt
         c = coarse.run(pair)
         starts = {"coarse stage": np.asarray(c.transform),
                   "perturbed": perturbation(pair.name, args.perturb_deg, args.perturb_cm) @ T_gt}
         for start, T0 in starts.items():
             row = {"pair": pair.name, "group": group, "start": start, "start_err": [rre(T0, T_gt), rte(T0, T_gt)]}
-            for name, pipe in pipes.items():
-                r = pipe.run(pair, init=T0)
+            for name in fine:
+                if start == "coarse stage":
+                    r = whole[name].run(pair)
+                    assert np.allclose(r.coarse_transform, T0), "the fine variants must start from the same pose"
+                else:
+                    r = given[name].run(pair, init=T0)
+                fd = r.details.get("fine", {})
                 row[name] = [rre(r.transform, T_gt), rte(r.transform, T_gt), float(r.timings.get("fine", 0.0)),
-                             bool(r.details.get("fine", {}).get("photometric", False))]
+                             bool(fd.get("photometric", False))]
+                if fd.get("degeneracy") is not None:  # what 'auto' reads (fine.degenerate_ratio)
+                    row["degeneracy"] = float(fd["degeneracy"])
             ci = colored_icp(pair.src, pair.tgt, T0)
             row["cicp"] = [rre(ci.T, T_gt), rte(ci.T, T_gt), ci.seconds]
             gi = generalized_icp(pair.src, pair.tgt, T0)
@@ -169,7 +182,9 @@ def tables(rows: list[dict]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=20, help="synthetic seeds 9000.. (x each overlap)")
+    ap.add_argument("--seeds", type=int, default=20, help="synthetic seeds from --first-seed (x each overlap)")
+    ap.add_argument("--first-seed", type=int, default=9000,
+                    help="9000: the evaluation seeds and ICL-NUIM (reports); 5000: the selection seeds alone (choices)")
     ap.add_argument("--overlaps", default="0.3,0.5,0.7")
     ap.add_argument("--perturb-deg", type=float, default=2.0)
     ap.add_argument("--perturb-cm", type=float, default=5.0)
