@@ -152,3 +152,14 @@ def test_the_refined_pose_is_judged_with_the_free_space_and_without_a_viewpoint_
     ev0 = Evidence.from_json(blind.details["evidence"])
     assert "coarse_confidence" not in blind.details and model.family(ev0) is model.models
     assert blind.confidence == pytest.approx(model(ev0, "fpfh")[0])
+
+
+def test_a_very_large_scan_is_read_on_a_stride():
+    """Bounded work whatever the input: above MAX_POINTS a cloud is read on an even stride (same answer here)."""
+    from gegs.registration import visibility
+
+    src, tgt = _wall(0, n=20000), _wall(1, n=20000)
+    big = np.repeat(tgt, 40, axis=0)  # 800k points, the same surfaces
+    fs = FreeSpace(src, big)
+    assert len(fs.tgt) <= visibility.MAX_POINTS
+    assert fs(make_T(t=[0, 0, -0.5])) == pytest.approx(free_space_violation(src, tgt, make_T(t=[0, 0, -0.5])), abs=0.02)

@@ -36,8 +36,15 @@ CELL = 0.004
 MARGIN = 0.05  # m: a point this far in front of the seen surface (plus REL x its depth) is in free space
 REL = 0.02  # Kinect-like depth noise is ~1.5% of z
 REACH = 4  # cells: the angular slack at silhouette edges (4 x 0.23 deg; a 3.2 cm shift at 2 m)
+MAX_POINTS = 300_000  # per cloud (FreeSpace reads a larger one on an even stride)
 TAN_LIMIT = 3.0  # rays beyond 72 deg off the axis are ignored: no depth camera sees there, and the grid stays
 #                  at most (2 x 3 / CELL)^2 = 2.25 M cells (18 MB) whatever the cloud
+
+
+def _thin(xyz: np.ndarray, n: int) -> np.ndarray:
+    """At most about ``n`` points of ``xyz`` (an even stride), as float64."""
+    step = max(1, -(-len(xyz) // n))
+    return np.asarray(xyz[::step], dtype=np.float64)
 
 
 def nearest_within(img: np.ndarray, reach: int) -> np.ndarray:
@@ -116,8 +123,10 @@ class FreeSpace:
                  rel: float = REL, reach: int = REACH) -> None:
         self.S_src = np.eye(4) if src_sensor is None else np.asarray(src_sensor, np.float64)
         self.S_tgt = np.eye(4) if tgt_sensor is None else np.asarray(tgt_sensor, np.float64)
-        self.src = apply(invert(self.S_src), np.asarray(src_xyz, np.float64))  # camera frames
-        self.tgt = apply(invert(self.S_tgt), np.asarray(tgt_xyz, np.float64))
+        # camera frames; a cloud above MAX_POINTS is read on an even stride of it (the calibration's clouds
+        # have 12-65k points, so nothing it read changes; a 10M-point scan costs what a 300k one does)
+        self.src = apply(invert(self.S_src), _thin(np.asarray(src_xyz), MAX_POINTS))
+        self.tgt = apply(invert(self.S_tgt), _thin(np.asarray(tgt_xyz), MAX_POINTS))
         self.cell, self.margin, self.rel = cell, margin, rel
         self.depth_src, self.depth_tgt = depth_image(self.src, cell, reach), depth_image(self.tgt, cell, reach)
 
