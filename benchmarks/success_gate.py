@@ -285,10 +285,9 @@ def refresh_free_space(path: Path, split: str, reaches=(0, 1, 2, 4), quick: bool
     root = shared_data_dir()
     t0 = time.perf_counter()
     for k, (_, pair) in enumerate((select_pairs if split == "select" else report_pairs)(root, quick)):
+        known = pair.src.sensor is not None and pair.tgt.sensor is not None  # as FreeSpace.of(pair) decides
         for reach in reaches:
-            fs = FreeSpace.of(pair) if pair.src.sensor is not None and pair.tgt.sensor is not None else None
-            if fs is not None and reach != REACH:
-                fs = FreeSpace(pair.src.xyz, pair.tgt.xyz, pair.src.sensor, pair.tgt.sensor, reach=reach)
+            fs = FreeSpace(pair.src.xyz, pair.tgt.xyz, pair.src.sensor, pair.tgt.sensor, reach=reach) if known else None
             for r in by_pair.get(pair.name, []):
                 vals = [float(fs(np.array(r[T]))) if fs is not None and T in r else float("nan")
                         for T in ("T_coarse", "T_final")]

@@ -263,7 +263,8 @@ def _sensor(meta: dict[str, Any], side: str, source: str) -> np.ndarray | None:
     """The cloud's ``sensor`` (:class:`~gegs.types.PointCloud`) from the pair's meta: the identity when
     ``meta["frame"]`` says the clouds are scans in their cameras' frames (:data:`~gegs.types.CAMERA_FRAME`),
     ``meta["sensors"][side]`` (a rigid 4x4) where :func:`save_pair` wrote one, else None (unknown)."""
-    given = (meta.get("sensors") or {}).get(side) if isinstance(meta.get("sensors"), dict) else None
+    sensors = meta.get("sensors")
+    given = sensors.get(side) if isinstance(sensors, dict) else None
     if given is not None:
         try:
             return validate_transform(np.asarray(given, dtype=np.float64), source, field=f"meta.sensors.{side}")

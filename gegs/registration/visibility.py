@@ -47,6 +47,13 @@ def _thin(xyz: np.ndarray, n: int) -> np.ndarray:
     return np.asarray(xyz[::step], dtype=np.float64)
 
 
+def _rays(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which points lie in front of a camera at the origin looking along +z, and their ray directions
+    ``(x/z, y/z)`` (the depth image's coordinates), (N,) bool and (n, 2)."""
+    ok = xyz[:, 2] > 1e-6
+    return ok, xyz[ok, :2] / xyz[ok, 2:3]
+
+
 def nearest_within(img: np.ndarray, reach: int) -> np.ndarray:
     """Each cell's smallest value within ``reach`` cells (a (2 reach + 1)^2 window, separable min filter;
     outside the image counts as nothing seen)."""
@@ -69,17 +76,17 @@ def depth_image(xyz: np.ndarray, cell: float = CELL, reach: int = REACH):
     grid over (x/z, y/z) of ``cell`` with the smallest z of the points in each cell, or within ``reach``
     cells of it (:func:`nearest_within`; inf: none), and its lower corner; None when no point lies in
     front of the camera (not a scan in its camera's frame)."""
-    z = xyz[:, 2]
-    ok = z > 1e-6
-    ok[ok] = (np.abs(xyz[ok, 0]) <= TAN_LIMIT * z[ok]) & (np.abs(xyz[ok, 1]) <= TAN_LIMIT * z[ok])
+    ok, uv = _rays(xyz)
+    keep = (np.abs(uv) <= TAN_LIMIT).all(1)
+    ok[ok] = keep
     if not ok.any():
         return None
-    u, v = xyz[ok, 0] / z[ok], xyz[ok, 1] / z[ok]
-    lo = np.array([u.min(), v.min()])
-    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
+    uv = uv[keep]
+    lo = uv.min(0)
+    ij = np.floor((uv - lo) / cell).astype(np.int64)
     shape = ij.max(0) + 1
     img = np.full(int(shape[0]) * int(shape[1]), np.inf)
-    np.minimum.at(img, ij[:, 0] * shape[1] + ij[:, 1], z[ok])
+    np.minimum.at(img, ij[:, 0] * shape[1] + ij[:, 1], xyz[ok, 2])
     return nearest_within(img.reshape(shape), reach), lo
 
 
@@ -91,12 +98,10 @@ def violations_into(points: np.ndarray, depth, cell: float = CELL, margin: float
     if depth is None:
         return 0, 0
     img, lo = depth
-    z = points[:, 2]
-    ok = z > 1e-6
-    u, v = points[ok, 0] / z[ok], points[ok, 1] / z[ok]
-    ij = np.floor((np.stack([u, v], 1) - lo) / cell).astype(np.int64)
+    ok, uv = _rays(points)
+    ij = np.floor((uv - lo) / cell).astype(np.int64)
     inside = (ij >= 0).all(1) & (ij[:, 0] < img.shape[0]) & (ij[:, 1] < img.shape[1])
-    zs = z[ok][inside]
+    zs = points[ok, 2][inside]
     zt = img[ij[inside, 0], ij[inside, 1]]
     seen = np.isfinite(zt)
     front = zs[seen] < zt[seen] - (margin + rel * zt[seen])
